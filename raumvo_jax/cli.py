@@ -19,6 +19,7 @@ from raumvo_jax._version import __version__
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
+    "evaluate": ("raumvo_jax.eval._cli", "KITTI odometry metrics (t_err, r_err, ATE, RPE), tables and plots of predicted trajectories"),
 }
 
 
