@@ -181,7 +181,7 @@ def read_kitti_trajectory(path, *, check: bool = True) -> KittiTrajectory:
         not_int = (index != np.round(index)) | (index < 0)
         if not_int.any():
             k = int(np.argmax(not_int))
-            raise ValueError(f"{path}:{numbers[k]}: frame index {index[k]!r} is not a non-negative integer")
+            raise ValueError(f"{path}:{numbers[k]}: frame index {float(index[k]):g} is not a non-negative integer")
         frames = index.astype(np.int64)
         step = np.diff(frames)
         if (step <= 0).any():

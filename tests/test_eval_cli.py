@@ -1,0 +1,104 @@
+"""``raumvo evaluate``: outputs, metrics.json shape, and bad input leaving OUT_DIR untouched."""
+
+import json
+import re
+
+import pytest
+from eval_synthetic import drive, perturb
+
+from raumvo_jax.cli import main
+from raumvo_jax.eval import evaluate_sequence, read_kitti_poses, write_kitti_poses
+
+SEQUENCE_KEYS = {"t_err", "r_err", "ate", "rpe_trans", "rpe_rot", "frames", "length_m"}
+
+
+@pytest.fixture
+def folders(tmp_path):
+    gt_dir, pred_dir = tmp_path / "gt", tmp_path / "pred"
+    gt_dir.mkdir()
+    pred_dir.mkdir()
+    gts = {}
+    for i, name in enumerate(["04", "09"]):
+        gts[name] = drive(150, seed=i)
+        write_kitti_poses(gt_dir / f"{name}.txt", gts[name])
+        write_kitti_poses(pred_dir / f"{name}.txt", perturb(gts[name], 10 + i))
+    return tmp_path, gt_dir, pred_dir, gts
+
+
+def _run(tmp_path, gt_dir, pred_dir, *extra, out="out"):
+    return main(["evaluate", "--gt", str(gt_dir), "--pred", str(pred_dir), "--out", str(tmp_path / out), *extra])
+
+
+def test_writes_metrics_tables_plots(folders, capsys):
+    tmp_path, gt_dir, pred_dir, gts = folders
+    assert _run(tmp_path, gt_dir, pred_dir, "--align", "6dof") == 0
+    out = tmp_path / "out"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["align"] == "6dof" and set(metrics["sequences"]) == {"04", "09"}
+    for name, m in metrics["sequences"].items():
+        assert SEQUENCE_KEYS <= set(m)
+        assert isinstance(m["frames"], int) and m["frames"] == 150
+        ref = evaluate_sequence(gts[name], read_kitti_poses(pred_dir / f"{name}.txt"), "6dof")
+        assert m["ate"] == pytest.approx(ref["ate"], rel=1e-12)
+    assert set(metrics["train_avg"]["sequences"]) == {"04"} and SEQUENCE_KEYS <= set(metrics["train_avg"])
+    assert metrics["total_avg"]["frames"] == 300
+    assert {p.name for p in out.iterdir()} == {"metrics.json", "metrics.md", "metrics.csv", "metrics.tex", "plots", "trajectories"}
+    assert len(list((out / "plots").glob("*.png"))) == 6
+    assert {p.name for p in (out / "trajectories").iterdir()} == {"04.txt", "04.tum", "09.txt", "09.tum"}
+    printed = capsys.readouterr().out
+    assert printed.startswith("| metric (6dof) | 04 | 09 | Train Avg. | Tot. Avg. |")
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no staging left
+
+
+def test_seqs_and_no_plots_into_existing_folder(folders):
+    tmp_path, gt_dir, pred_dir, _ = folders
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "keep.txt").write_text("mine")
+    assert _run(tmp_path, gt_dir, pred_dir, "--seqs", "9", "--no-plots") == 0
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert list(metrics["sequences"]) == ["09"] and metrics["train_avg"] is None
+    assert (tmp_path / "out" / "keep.txt").read_text() == "mine" and not (tmp_path / "out" / "plots").exists()
+
+
+def _corrupt(path, line_no, new_line):
+    lines = path.read_text().splitlines()
+    lines[line_no - 1] = new_line
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda g, p: _corrupt(p / "09.txt", 5, "1 2 3"), r"pred/09\.txt:5: expected 12 or 13 values, got 3"),
+        (lambda g, p: _corrupt(g / "04.txt", 7, " ".join(["nan"] * 12)), r"gt/04\.txt:7: non-finite value 'nan'"),
+        (lambda g, p: (p / "04.txt").write_text(""), r"pred/04\.txt: empty file"),
+        (lambda g, p: (p / "09.txt").write_text((p / "09.txt").read_text() * 2), r"pred/09\.txt: 300 poses, longer than the ground truth"),
+        (lambda g, p: (g / "09.txt").unlink(), r"sequence 09: .*gt/09\.txt not found"),
+    ],
+)
+def test_bad_input_one_line_error_and_nothing_written(folders, capsys, damage, message):
+    tmp_path, gt_dir, pred_dir, _ = folders
+    damage(gt_dir, pred_dir)
+    assert _run(tmp_path, gt_dir, pred_dir) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("raumvo evaluate: error: ")
+    assert re.search(message, err[0]), err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["gt", "pred"]  # no OUT_DIR, no staging
+
+
+def test_missing_requested_sequence(folders, capsys):
+    tmp_path, gt_dir, pred_dir, _ = folders
+    assert _run(tmp_path, gt_dir, pred_dir, "--seqs", "05") == 2
+    assert "sequence 05:" in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
+def test_warnings_and_notices(folders, capsys):
+    tmp_path, gt_dir, pred_dir, gts = folders
+    pred = perturb(gts["09"], 3)[:120]
+    pred[[10, 20], :3, :3] *= 1.1
+    write_kitti_poses(pred_dir / "09.txt", pred)
+    assert _run(tmp_path, gt_dir, pred_dir, "--seqs", "09", "--no-plots") == 0
+    err = capsys.readouterr().err
+    assert "warning:" in err and "2 of 120 pose(s) have a rotation block that is not a rotation" in err
+    assert "note:" in err and "120 of the ground truth's 150 frames" in err
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["sequences"]["09"]["frames"] == 120
