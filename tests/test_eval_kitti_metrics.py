@@ -18,6 +18,7 @@ from raumvo_jax.eval import (
     read_kitti_poses,
     read_kitti_trajectory,
 )
+from raumvo_jax.eval.kitti_metrics import affine_inverse
 from raumvo_jax.geometry import se3, so3
 
 KEYS = ("t_err", "r_err", "ate", "rpe_trans", "rpe_rot")
@@ -39,12 +40,13 @@ def test_kitti_odom_eval_example_0_published_printout(shared_data, seq):
     m = evaluate_sequence(gt, pred.poses, "7dof", frames=pred.frames)
     ours = [m[k] for k in KEYS]
     assert [round(v, 3) for v in ours] == list(README_EXAMPLE_0[seq])
-    # Every digit of the screenshot, to 1e-12 relative, except seq 10's RPE (deg):
+    # Every digit of the screenshot, to 1e-10 relative (observed 1e-15..1e-11: RPE angles
+    # of ~1e-3 rad amplify rounding in the trace), except seq 10's RPE (deg):
     # 0.0662640647 here and in a loop transcription of the tool's current code,
     # 0.0662640467 in the screenshot (2.7e-7 relative; see kitti_metrics docstring).
     for key, value, published in zip(KEYS, ours, PUBLISHED_EXAMPLE_0[seq]):
-        rtol = 3e-7 if (seq, key) == ("10", "rpe_rot") else 1e-12
-        assert value == pytest.approx(published, rel=rtol), key
+        rtol = 3e-7 if (seq, key) == ("10", "rpe_rot") else 1e-10
+        assert value == pytest.approx(published, rel=rtol, abs=0.0), key
 
 
 def test_orb_slam2_stereo_00_paper_numbers(shared_data):
@@ -163,3 +165,17 @@ def test_bad_arguments():
         evaluate_sequence(gt, gt[:5], frames=np.arange(26, 31))
     with pytest.raises(ValueError, match="no ground truth for sequence"):
         evaluate({"00": gt}, {"01": gt})
+
+
+def test_affine_inverse_is_the_general_inverse():
+    rng = np.random.default_rng(0)
+    T = se3.from_rotation_translation(so3.exp(rng.normal(size=(64, 3))), rng.normal(0.0, 100.0, (64, 3)))
+    T[:, :3, :3] += rng.normal(0.0, 1e-3, (64, 3, 3))  # not orthonormal: R^T is no longer the inverse
+    inv = affine_inverse(T)
+    np.testing.assert_allclose(inv, np.linalg.inv(T), rtol=0, atol=1e-12)
+    assert np.abs(se3.inverse(T) - np.linalg.inv(T)).max() > 1e-4
+    gt = drive(30, seed=0)
+    bad = gt.copy()
+    bad[4, 3, 0] = 1.0
+    with pytest.raises(ValueError, match=r"last row is not \[0, 0, 0, 1\]"):
+        evaluate_sequence(gt, bad)

@@ -43,8 +43,9 @@ Subtleties found while reproducing kitti-odom-eval to all printed digits
   4x4 matrices and read the angle from the trace of the resulting,
   not-quite-rotation error matrix. A 1e-7 error in the trace moves a segment
   angle of 5 mrad by ~1e-5 relative, and the published digits depend on it:
-  this module therefore uses the general inverse (``np.linalg.inv``, batched)
-  for the re-expression in the first frame and for the error poses, and the
+  this module therefore uses the general inverse (``np.linalg.inv`` for the
+  re-expression in the first frame, :func:`affine_inverse` - adjugate over
+  determinant, vectorised - for the error poses), and the
   trace formula for angles, exactly as the reference. Measured on
   kitti-odom-eval's example_0 (7dof): with the closed-form rigid inverse
   ``se3.inverse`` instead, ATE and t_err move by ~4e-7 relative, r_err by
@@ -93,6 +94,7 @@ __all__ = [
     "evaluate_sequence_detailed",
     "evaluate",
     "average_metrics",
+    "affine_inverse",
 ]
 
 SEGMENT_LENGTHS = (100, 200, 300, 400, 500, 600, 700, 800)
@@ -140,10 +142,36 @@ def path_distances(T_w) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.sqrt(np.sum(step * step, axis=1)))])
 
 
-def _error_poses(A_a, A_b, B_a, B_b) -> np.ndarray:
-    """``inv(inv(A_a) A_b) @ (inv(B_a) B_b)`` for (K, 4, 4) stacks, general inverse (see module doc)."""
-    inv = np.linalg.inv
-    return inv(inv(A_a) @ A_b) @ (inv(B_a) @ B_b)
+def affine_inverse(T) -> np.ndarray:
+    """General inverse of affine (..., 4, 4) matrices ``[A | t; 0 0 0 1]``: ``[A^-1 | -A^-1 t]``.
+
+    ``A^-1`` is the adjugate over the determinant (elementwise, vectorised),
+    the exact inverse of the given matrix whether or not ``A`` is orthonormal
+    (the closed-form ``se3.inverse`` assumes ``A^-1 = A^T``; see the module
+    docstring for why that matters here). Agrees with ``np.linalg.inv`` to a
+    few ulps on poses and is ~10x faster on stacks of 4x4 matrices.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    a = T[..., :3, :3]
+    # cofactor rows: cross products of the columns' complements
+    c0 = np.cross(a[..., :, 1], a[..., :, 2])
+    c1 = np.cross(a[..., :, 2], a[..., :, 0])
+    c2 = np.cross(a[..., :, 0], a[..., :, 1])
+    det = np.sum(a[..., :, 0] * c0, axis=-1)
+    a_inv = np.stack([c0, c1, c2], axis=-2) / det[..., None, None]
+    out = np.zeros_like(T)
+    out[..., :3, :3] = a_inv
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", a_inv, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _error_poses(A_inv, A, B_inv, B, a, b) -> np.ndarray:
+    """``inv(inv(A_a) A_b) @ (inv(B_a) B_b) = (inv(A_b) A_a) @ (inv(B_a) B_b)`` for index arrays a, b.
+
+    ``A_inv``, ``B_inv`` are the per-frame general inverses (computed once).
+    """
+    return (A_inv[b] @ A[a]) @ (B_inv[a] @ B[b])
 
 
 def _trace_angle(E) -> np.ndarray:
@@ -167,6 +195,8 @@ def _check_inputs(T_w_gt, T_w_pred, frames, align):
             raise ValueError(f"evaluate: '{name}' must have shape (N, 4, 4) with N >= 2, got {x.shape}")
         if not np.all(np.isfinite(x)):
             raise ValueError(f"evaluate: '{name}' holds non-finite values")
+        if np.any(x[:, 3, :] != np.array([0.0, 0.0, 0.0, 1.0])[None, :]):
+            raise ValueError(f"evaluate: '{name}' has poses whose last row is not [0, 0, 0, 1]")
     if frames is None:
         if pred.shape[0] > gt.shape[0]:
             raise ValueError(
@@ -217,13 +247,14 @@ def evaluate_sequence_detailed(T_w_gt, T_w_pred, align: str = "7dof", *, frames=
     last = ends.T[valid_t]
     seg_len = np.broadcast_to(lengths[None, :], valid_t.shape)[valid_t]
     s, e = position[first], position[last]
-    E = _error_poses(pred[s], pred[e], gt[s], gt[e])  # inv(P_s^-1 P_e) @ (G_s^-1 G_e)
+    pred_inv, gt_inv = affine_inverse(pred), affine_inverse(gt)
+    E = _error_poses(pred_inv, pred, gt_inv, gt, s, e)  # inv(P_s^-1 P_e) @ (G_s^-1 G_e)
     seg_t = _translation_norm(E) / seg_len
     seg_r = _trace_angle(E) / seg_len
 
     # RPE over consecutive predicted frames.
     consecutive = np.flatnonzero(np.diff(frames) == 1)
-    E1 = _error_poses(gt[consecutive], gt[consecutive + 1], pred[consecutive], pred[consecutive + 1])
+    E1 = _error_poses(gt_inv, gt, pred_inv, pred, consecutive, consecutive + 1)
     rpe_trans = _translation_norm(E1)
     rpe_rot = np.degrees(_trace_angle(E1))
 
