@@ -19,6 +19,7 @@ from raumvo_jax._version import __version__
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
+    "synth": ("raumvo_jax.data._cli", "render a synthetic KITTI-like dataset (images, depth, poses) in the KITTI layout"),
 }
 
 

@@ -1,0 +1,55 @@
+"""Data: the synthetic KITTI-like world, sequence readers, the triplet sampler and the loader.
+
+- Sequences: :func:`open_kitti_sequence`, :func:`open_image_folder` -> :class:`Sequence`;
+  :func:`open_split` opens the train or test sequences of a KITTI-layout root.
+- Training batches: :class:`TripletLoader` (see ``docs/INTERFACES.md``, "Training batches").
+- Synthetic world: :func:`synthesize` (the ``raumvo synth`` command), :func:`make_trajectory`,
+  :func:`make_city`, :class:`Renderer`, :func:`kitti_like_intrinsics`.
+"""
+
+from raumvo_jax.data.augment import ColorJitter, apply_color_jitter, flip_triplet, sample_color_jitter
+from raumvo_jax.data.folder import open_image_folder, read_intrinsics
+from raumvo_jax.data.kitti import list_kitti_sequences, open_kitti_sequence, read_pose_file
+from raumvo_jax.data.loader import TripletLoader, prepare_matches, resize_image
+from raumvo_jax.data.sampler import TripletSampler
+from raumvo_jax.data.sequence import DataError, Sequence, image_size_of
+from raumvo_jax.data.splits import KITTI_TEST, KITTI_TRAIN, open_split, split_names
+from raumvo_jax.data.synthetic import (
+    City,
+    Renderer,
+    Trajectory,
+    kitti_like_intrinsics,
+    make_city,
+    make_trajectory,
+    synthesize,
+)
+
+__all__ = [
+    "Sequence",
+    "DataError",
+    "image_size_of",
+    "open_kitti_sequence",
+    "open_image_folder",
+    "read_intrinsics",
+    "read_pose_file",
+    "list_kitti_sequences",
+    "open_split",
+    "split_names",
+    "KITTI_TRAIN",
+    "KITTI_TEST",
+    "TripletSampler",
+    "TripletLoader",
+    "prepare_matches",
+    "resize_image",
+    "ColorJitter",
+    "sample_color_jitter",
+    "apply_color_jitter",
+    "flip_triplet",
+    "City",
+    "Trajectory",
+    "Renderer",
+    "make_city",
+    "make_trajectory",
+    "kitti_like_intrinsics",
+    "synthesize",
+]
