@@ -21,6 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=_size, default=(640, 192), help="image size WxH (default 640x192)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the world and trajectories (default 0)")
     parser.add_argument("--noise", type=float, default=0.0, help="std of Gaussian sensor noise in [0, 1] units")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="sequences rendered at once in separate processes (default 2, one per core here)")
     parser.add_argument("--overwrite", action="store_true", help="replace sequences in a non-empty --out")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -33,7 +35,7 @@ def run(args) -> int:
     if not 0.0 <= args.noise < 0.5:
         raise ValueError(f"--noise must be in [0, 0.5), got {args.noise}")
     manifest = synthesize(args.out, args.sequences, args.frames, args.size, args.seed, overwrite=args.overwrite,
-                          noise_std=args.noise, progress=not args.quiet)
+                          noise_std=args.noise, progress=not args.quiet, workers=args.workers)
     frames = args.sequences * args.frames
     print(json.dumps({"out": args.out, "sequences": args.sequences, "frames": frames,
                       "frames_per_s": round(frames / max(manifest["elapsed_s"], 1e-9), 2),

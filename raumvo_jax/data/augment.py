@@ -48,31 +48,38 @@ def sample_color_jitter(rng: np.random.Generator, brightness=0.2, contrast=0.2, 
     return ColorJitter(b, c, s, h, order)
 
 
-def _grey(images: np.ndarray) -> np.ndarray:
-    return images @ GREY_WEIGHTS
+def _jitter_one(img: np.ndarray, jitter: ColorJitter) -> np.ndarray:
+    """Jitter one (H, W, 3) float32 image in place (cv2 kernels: one pass per operation)."""
+    for op in jitter.order:
+        if op == 0:
+            img *= np.float32(jitter.brightness)
+        elif op == 1:
+            mean = float(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).mean())  # ITU-R 601 weights, as torchvision
+            img *= np.float32(jitter.contrast)
+            img += np.float32((1 - jitter.contrast) * mean)
+        elif op == 2:
+            grey = cv2.cvtColor(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
+            cv2.addWeighted(img, float(jitter.saturation), grey, float(1 - jitter.saturation), 0.0, dst=img)
+        elif jitter.hue != 0.0:
+            hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)  # float input: H in degrees [0, 360)
+            h = hsv[..., 0]
+            h += np.float32(360.0 * jitter.hue)
+            h[h >= 360.0] -= np.float32(360.0)
+            h[h < 0.0] += np.float32(360.0)
+            cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB, dst=img)
+        np.clip(img, 0.0, 1.0, out=img)
+    return img
 
 
 def apply_color_jitter(images: np.ndarray, jitter: ColorJitter) -> np.ndarray:
-    """Jitter (..., H, W, 3) float32 RGB images in [0, 1]; returns a new float32 array."""
-    out = np.array(images, np.float32, copy=True)
-    lead = out.shape[:-3]
-    for op in jitter.order:
-        if op == 0:
-            out *= np.float32(jitter.brightness)
-        elif op == 1:
-            # the mean grey level of each image separately (torchvision: per image)
-            mean = _grey(out).mean(axis=(-2, -1), keepdims=True)[..., None]
-            out = np.float32(jitter.contrast) * out + np.float32(1 - jitter.contrast) * mean
-        elif op == 2:
-            grey = _grey(out)[..., None]
-            out = np.float32(jitter.saturation) * out + np.float32(1 - jitter.saturation) * grey
-        else:
-            if jitter.hue != 0.0:
-                flat = out.reshape(-1, out.shape[-2], 3)
-                hsv = cv2.cvtColor(np.ascontiguousarray(flat), cv2.COLOR_RGB2HSV)  # H in degrees [0, 360)
-                hsv[..., 0] = np.mod(hsv[..., 0] + np.float32(360.0 * jitter.hue), np.float32(360.0))
-                out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB).reshape(lead + out.shape[-3:])
-        np.clip(out, 0.0, 1.0, out=out)
+    """Jitter (..., H, W, 3) float32 RGB images in [0, 1]; returns a new float32 array.
+
+    The same factors for every image; contrast uses each image's own mean grey level.
+    """
+    out = np.array(images, np.float32, copy=True, order="C")
+    flat = out.reshape((-1,) + out.shape[-3:])
+    for k in range(flat.shape[0]):
+        _jitter_one(flat[k], jitter)
     return out
 
 

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from raumvo_jax.data.textures import MATERIAL_INDEX, TextureAtlas, build_atlas, sample_atlas
+from raumvo_jax.data.textures import MATERIAL_INDEX, TextureAtlas, build_atlas, sample_atlas, wrap
 from raumvo_jax.geometry import camera, se3, so3
 
 __all__ = [
@@ -495,7 +495,7 @@ class Renderer:
     synthesis) reproduces them closely.
     """
 
-    _TILE = 16
+    _TILE = 8
 
     def __init__(self, city: City, atlas: TextureAtlas, K, size, max_range_m: float = 250.0, mip_bias: float = 0.5,
                  noise_std: float = 0.0, seed: int = 0):
@@ -621,7 +621,8 @@ class Renderer:
         D = (R @ self._rays_cam).astype(np.float32).reshape(3, H, W)  # world-frame rays, camera z = 1
         with np.errstate(divide="ignore", invalid="ignore"):
             Z = np.where(D[2] < 0, np.float32(-o[2]) / D[2], np.float32(np.inf)).astype(np.float32)
-        Fid = np.where(np.isfinite(Z), -1, -2).astype(np.int64)  # -1 road, -2 sky
+        Fid = np.where(np.isfinite(Z), 1, 0).astype(np.int64)  # 0 sky, 1 road, 2 + k: drawn[k]
+        drawn = []
         faces, rects, zmins = self._visible_faces(R, o)
         near = np.float32(0.05)
         others = ((1, 2), (0, 2), (0, 1))
@@ -632,89 +633,107 @@ class Renderer:
         Zpad[:H, :W] = Z
         Z = Zpad[:H, :W]
         Zt = Zpad.reshape(Ht, TILE, Wt, TILE).max(axis=(1, 3))
-        lo, hi = self.f_lo - 0.0, self.f_hi
-        axes = self.f_axis
-        plane = self.f_plane
+        # per-face scalars relative to the camera, as Python floats for the loop below
+        ax = self.f_axis[faces]
+        oth = np.array(others)[ax]
+        plane_rel = (self.f_plane[faces] - o[ax]).tolist()
+        lo1 = (self.f_lo[faces, 0] - o[oth[:, 0]]).tolist()
+        hi1 = (self.f_hi[faces, 0] - o[oth[:, 0]]).tolist()
+        lo2 = (self.f_lo[faces, 1] - o[oth[:, 1]]).tolist()
+        hi2 = (self.f_hi[faces, 1] - o[oth[:, 1]]).tolist()
+        ax = ax.tolist()
         with np.errstate(divide="ignore", invalid="ignore"):
-            for f, (r0, r1, c0, c1), zmin in zip(faces.tolist(), rects.tolist(), zmins.tolist()):
+            for k, (f, (r0, r1, c0, c1), zmin) in enumerate(zip(faces.tolist(), rects.tolist(), zmins.tolist())):
                 tr0, tr1, tc0, tc1 = r0 // TILE, -(-r1 // TILE), c0 // TILE, -(-c1 // TILE)
                 if Zt[tr0:tr1, tc0:tc1].max() <= zmin:
                     continue  # everything in its rectangle is nearer: hidden
-                a = int(axes[f])
+                a = ax[k]
                 b1, b2 = others[a]
                 Zs = Z[r0:r1, c0:c1]
-                t = np.float32(plane[f] - o[a]) / D[a, r0:r1, c0:c1]
-                p1 = t * D[b1, r0:r1, c0:c1]
-                p2 = t * D[b2, r0:r1, c0:c1]
-                m = (t > near) & (t < Zs)
-                m &= (p1 >= lo[f, 0] - o[b1]) & (p1 <= hi[f, 0] - o[b1])
-                m &= (p2 >= lo[f, 1] - o[b2]) & (p2 <= hi[f, 1] - o[b2])
-                Zs[m] = t[m]
-                Fid[r0:r1, c0:c1][m] = f
+                t = np.float32(plane_rel[k]) / D[a, r0:r1, c0:c1]
+                p = t * D[b1, r0:r1, c0:c1]
+                m = p >= lo1[k]
+                m &= p <= hi1[k]
+                np.multiply(t, D[b2, r0:r1, c0:c1], out=p)
+                m &= p >= lo2[k]
+                m &= p <= hi2[k]
+                m &= t > near
+                m &= t < Zs
+                np.copyto(Zs, t, where=m)
+                np.copyto(Fid[r0:r1, c0:c1], len(drawn) + 2, where=m)
+                drawn.append(f)
                 blk = Zpad[tr0 * TILE:tr1 * TILE, tc0 * TILE:tc1 * TILE]
                 Zt[tr0:tr1, tc0:tc1] = blk.reshape(tr1 - tr0, TILE, tc1 - tc0, TILE).max(axis=(1, 3))
-        image = self._shade(D, Z, Fid, o)
+        image = self._shade(D, Z, Fid, np.array(drawn, np.int64), o)
         depth = np.where(np.isfinite(Z), Z, 0.0).astype(np.float32)
         if self.noise_std > 0:
             image = image + self._noise_rng.normal(0.0, self.noise_std, image.shape).astype(np.float32)
         return np.clip(image, 0.0, 1.0), depth
 
-    def _shade(self, D, Z, Fid, o):
-        H, W = Z.shape
-        out = np.empty((H * W, 3), np.float32)
-        fid = Fid.reshape(-1)
-        z = Z.reshape(-1)
-        hit = np.nonzero(fid >= -1)[0]
-        sky = np.nonzero(fid == -2)[0]
-        Df = D.reshape(3, -1)
-        if sky.size:
-            elev = np.clip(Df[2, sky] / np.sqrt(np.sum(Df[:, sky] ** 2, axis=0)), 0.0, 1.0)
-            g = np.clip(elev / 0.45, 0.0, 1.0)[:, None]
-            out[sky] = np.array([0.86, 0.9, 0.95], np.float32) * (1 - g) + np.array([0.42, 0.6, 0.88], np.float32) * g
-        if hit.size == 0:
-            return out.reshape(H, W, 3)
-        f = fid[hit]
-        road = f < 0
-        fs = np.where(road, 0, f)
-        t = z[hit]
-        P = Df[:, hit] * t[None]  # hit points relative to the camera (float32, small)
-        axis = np.where(road, 2, self.f_axis[fs])
-        mat = np.where(road, MATERIAL_INDEX["asphalt"], self.f_mat[fs])
-        # ground floor of buildings: the shop-front material below GROUND_FLOOR_M
-        height = P[2] + np.float32(o[2])
-        shop = np.where(road, -1, self.f_shop[fs])
-        is_shop = (shop >= 0) & (axis != 2) & (height < GROUND_FLOOR_M)
-        mat = np.where(is_shop, shop, mat)
+    def _face_table(self, drawn: np.ndarray, o: np.ndarray) -> np.ndarray:
+        """Per-frame shading attributes (rows, 2 + len(drawn)) float32; column 0 sky, 1 road.
+
+        Rows: base_u, base_v (texture offset of the camera position, reduced modulo the tile in
+        float64 so that float32 pixel arithmetic stays precise far from the origin); cu_x, cu_y
+        (u = cu . hit_xy), cv_y, cv_z; normal n_x, n_y, n_z; 1 / texel; tint r, g, b; material;
+        shop-front material (-1 none).
+        """
+        F = len(drawn)
+        tab = np.zeros((16, F + 2), np.float64)
+        axis = np.concatenate([[2, 2], self.f_axis[drawn]])
+        mat = np.concatenate([[MATERIAL_INDEX["asphalt"]] * 2, self.f_mat[drawn]])
+        shop = np.concatenate([[-1, -1], self.f_shop[drawn]])
+        off = np.concatenate([np.zeros((2, 2)), self.f_off[drawn]])
+        tint = np.concatenate([np.ones((2, 3), np.float32), self.f_tint[drawn]])
         tile = self.atlas.tile_m[mat].astype(np.float64)
-        # surface coordinates: the two world axes spanning the face (periodic, so the large
-        # world offset is reduced modulo the tile in float64 before adding the float32 part)
-        su = np.where(axis == 0, P[1], P[0])
-        sv = np.where(axis == 2, P[1], P[2])
-        off = np.where(road[:, None], 0.0, self.f_off[fs])
-        ou = np.where(axis == 0, o[1], o[0]) + off[:, 0]
+        u_is_y = axis == 0  # faces x = c span (y, z); y = c span (x, z); z = c span (x, y)
+        v_is_y = axis == 2
         # vertical faces keep v = height above the road, so windows sit on floors
-        ov = np.where(axis == 2, o[1] + off[:, 1], o[2])
-        base_u = np.mod(ou, tile).astype(np.float32)
-        base_v = np.mod(ov, tile).astype(np.float32)
-        texel = (tile / 512.0).astype(np.float32)
-        tu = (base_u + su) / texel
-        tv = (base_v + sv) / texel
+        tab[0] = np.mod(np.where(u_is_y, o[1], o[0]) + off[:, 0], tile)
+        tab[1] = np.mod(np.where(v_is_y, o[1] + off[:, 1], o[2]), tile)
+        tab[2] = ~u_is_y
+        tab[3] = u_is_y
+        tab[4] = v_is_y
+        tab[5] = ~v_is_y
+        tab[6 + axis, np.arange(F + 2)] = 1.0
+        tab[9] = 512.0 / tile
+        tab[10:13] = tint.T
+        tab[13] = mat
+        tab[14] = shop
+        return tab.astype(np.float32)
+
+    def _shade(self, D, Z, Fid, drawn, o):
+        """Colour of every pixel: Fid (H, W) local ids (0 sky, 1 road, 2 + k = drawn[k])."""
+        H, W = Z.shape
+        g = self._face_table(drawn, o)[:, Fid]  # (16, H, W)
+        sky = Fid == 0
+        t = np.where(sky, np.float32(0.0), Z)
+        P = D * t[None]  # hit points relative to the camera (float32, small)
+        tu = (g[0] + P[0] * g[2] + P[1] * g[3]) * g[9]
+        tv = (g[1] + P[1] * g[4] + P[2] * g[5]) * g[9]
         # pixel footprint on the surface (m): t / f across the ray, / cos(incidence) along it
-        Dh = Df[:, hit]
-        norm = np.sqrt(np.sum(Dh * Dh, axis=0))
-        cos_inc = np.abs(np.choose(axis, Dh)) / norm
-        cos_inc = np.maximum(cos_inc, 1e-3)
-        minor = t / np.float32(self._focal)
-        footprint = minor / np.sqrt(cos_inc)
-        level = np.log2(np.maximum(footprint / texel, 1e-6)) + np.float32(self.mip_bias)
-        col = sample_atlas(self.atlas, mat, tu.astype(np.float32), tv.astype(np.float32), level.astype(np.float32))
-        tint = np.where(road[:, None], np.float32(1.0), self.f_tint[fs])
-        col = col * tint
-        if road.any():
-            r = np.nonzero(road)[0]
-            col[r] = self._markings(col[r], P[0, r], P[1, r], o, minor[r] / cos_inc[r])
-        out[hit] = col
-        return out.reshape(H, W, 3)
+        dn = np.abs(D[0] * g[6] + D[1] * g[7] + D[2] * g[8])
+        norm = np.sqrt(D[0] * D[0] + D[1] * D[1] + D[2] * D[2])
+        cos_inc = np.maximum(dn / norm, np.float32(1e-3))
+        minor = t * np.float32(1.0 / self._focal)
+        level = np.log2(np.maximum(minor * g[9] / np.sqrt(cos_inc), np.float32(1e-6))) + np.float32(self.mip_bias)
+        mat = g[13].astype(np.int64)
+        # ground floor of buildings: the shop-front material below GROUND_FLOOR_M
+        is_shop = (g[14] >= 0) & (P[2] + np.float32(o[2]) < np.float32(GROUND_FLOOR_M))
+        mat = np.where(is_shop, g[14].astype(np.int64), mat)
+        col = sample_atlas(self.atlas, mat, tu, tv, level)
+        col *= np.moveaxis(g[10:13], 0, -1)
+        road = np.nonzero((Fid == 1).reshape(-1))[0]
+        if road.size:
+            flat = col.reshape(-1, 3)
+            fp = (minor / cos_inc).reshape(-1)[road]
+            flat[road] = self._markings(flat[road], P[0].reshape(-1)[road], P[1].reshape(-1)[road], o, fp)
+        if sky.any():
+            elev = np.clip(D[2] / norm, 0.0, 1.0)
+            k = np.clip(elev / np.float32(0.45), 0.0, 1.0)[..., None]
+            sky_col = np.array([0.86, 0.9, 0.95], np.float32) * (1 - k) + np.array([0.42, 0.6, 0.88], np.float32) * k
+            col = np.where(sky[..., None], sky_col, col)
+        return col
 
     def _markings(self, col, px, py, o, fp):
         """Paint lane markings and crosswalks on road pixels (camera-relative x, y; footprint m)."""
@@ -734,7 +753,7 @@ class Renderer:
             return np.clip((width / 2 - np.abs(d - centre)) / fp + 0.5, 0.0, 1.0)
 
         def dashes(along, period, on):
-            ph = np.mod(along, period)
+            ph = wrap(along, np.float32(period))
             return np.clip(np.minimum(ph, on - ph) / fp + 0.5, 0.0, 1.0) * (ph < on + fp) + \
                 np.clip((ph - period) / fp + 0.5, 0.0, 1.0)
 
@@ -750,7 +769,7 @@ class Renderer:
             a = np.abs(lateral)
             yellow = band(a, 0.14, 0.12)
             white = band(a, LANE_OUTER - LANE_INNER, 0.13) * dashes(along, 9.0, 3.0) + band(a, 7.0, 0.15)
-            zebra = band(dist_cross, 2.2, 3.0) * (a < 7.0) * band(np.mod(lateral, 1.2), 0.6, 0.6)
+            zebra = band(dist_cross, 2.2, 3.0) * (a < 7.0) * band(wrap(lateral, np.float32(1.2)), 0.6, 0.6)
             paint_y = np.where(on_street, np.maximum(paint_y, yellow), paint_y)
             paint_w = np.where(on_street, np.maximum(paint_w, np.clip(white + zebra, 0, 1)), paint_w)
         white_col = np.array([0.88, 0.88, 0.86], np.float32)
@@ -790,6 +809,14 @@ def poses_text(poses: np.ndarray) -> str:
     return "".join(" ".join(f"{v:.12e}" for v in T[:3].reshape(-1)) + "\n" for T in poses)
 
 
+# zlib level 1, Huffman-only with the SUB filter: half the time of plain level 1 for 25% more bytes
+_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+if hasattr(cv2, "IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY"):
+    _PNG_FAST += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+if hasattr(cv2, "IMWRITE_PNG_FILTER_SUB"):
+    _PNG_FAST += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+
+
 def write_sequence(root: str, index: int, num_frames: int, size, seed: int, atlas: TextureAtlas | None = None,
                    kind: str | None = None, noise_std: float = 0.0, mip_bias: float = 0.5, progress=None) -> dict:
     """Render and write sequence ``index`` (folder name ``%02d``) under ``root`` (KITTI layout).
@@ -816,7 +843,7 @@ def write_sequence(root: str, index: int, num_frames: int, size, seed: int, atla
     os.makedirs(os.path.join(tmp, "depth"))
     _write_text(os.path.join(tmp, "calib.txt"), _calib_text(K))
     _write_text(os.path.join(tmp, "times.txt"), "".join(f"{t:.6e}\n" for t in traj.times))
-    png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    png = _PNG_FAST
     for i in range(num_frames):
         image, depth = renderer.render(traj.T_world_cam[i])
         rgb8 = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
@@ -836,12 +863,28 @@ def write_sequence(root: str, index: int, num_frames: int, size, seed: int, atla
             "max_speed_mps": float(traj.speed.max()), "seed": seq_seed}
 
 
+_PROGRESS_QUEUE = None
+
+
+def _worker_init(queue):
+    global _PROGRESS_QUEUE
+    _PROGRESS_QUEUE = queue
+
+
+def _worker_write(root, index, num_frames, size, seed, noise_std):
+    queue = _PROGRESS_QUEUE
+    return write_sequence(root, index, num_frames, size, seed, noise_std=noise_std,
+                          progress=(lambda n: queue.put(n)) if queue is not None else None)
+
+
 def synthesize(root: str, sequences=11, num_frames: int = 500, size=(640, 192), seed: int = 0,
-               overwrite: bool = False, noise_std: float = 0.0, train=None, test=None, progress: bool = True) -> dict:
+               overwrite: bool = False, noise_std: float = 0.0, train=None, test=None, progress: bool = True,
+               workers: int = 1) -> dict:
     """Write a synthetic KITTI-like dataset; ``sequences`` is a count or a list of indices.
 
-    Refuses a non-empty ``root`` unless ``overwrite``. Writes ``root/synth.json`` (settings,
-    split: default train = 00-08, test = 09-10 where present) last.
+    Refuses a non-empty ``root`` unless ``overwrite``. ``workers`` > 1 renders that many
+    sequences at once in separate processes (the output does not depend on it). Writes
+    ``root/synth.json`` (settings, split: default train = 00-08, test = 09-10 where present) last.
     """
     indices = list(range(sequences)) if isinstance(sequences, int) else [int(s) for s in sequences]
     if not indices or any(i < 0 or i > 99 for i in indices):
@@ -861,7 +904,9 @@ def synthesize(root: str, sequences=11, num_frames: int = 500, size=(640, 192), 
         for entry in os.listdir(seq_dir):
             if entry.startswith(".") and ".partial-" in entry:
                 shutil.rmtree(os.path.join(seq_dir, entry), ignore_errors=True)
-    atlas = build_atlas(seed)
+    if workers < 1:
+        raise ValueError(f"synth: --workers must be >= 1, got {workers}")
+    workers = min(int(workers), len(indices))
     summaries = []
     bar = None
     if progress:
@@ -869,9 +914,13 @@ def synthesize(root: str, sequences=11, num_frames: int = 500, size=(640, 192), 
         bar = tqdm(total=len(indices) * num_frames, unit="frame", desc="synth")
     t0 = time.perf_counter()
     try:
-        for i in indices:
-            summaries.append(write_sequence(root, i, num_frames, (W, H), seed, atlas=atlas, noise_std=noise_std,
-                                            progress=bar.update if bar else None))
+        if workers == 1:
+            atlas = build_atlas(seed)
+            for i in indices:
+                summaries.append(write_sequence(root, i, num_frames, (W, H), seed, atlas=atlas, noise_std=noise_std,
+                                                progress=bar.update if bar else None))
+        else:
+            summaries = _synthesize_parallel(root, indices, num_frames, (W, H), seed, noise_std, workers, bar)
     finally:
         if bar is not None:
             bar.close()
@@ -885,3 +934,37 @@ def synthesize(root: str, sequences=11, num_frames: int = 500, size=(640, 192), 
     _write_text(os.path.join(root, "synth.json"), json.dumps(manifest, indent=1) + "\n")
     manifest["elapsed_s"] = elapsed
     return manifest
+
+
+def _synthesize_parallel(root, indices, num_frames, size, seed, noise_std, workers, bar):
+    """Sequences in ``workers`` spawned processes (not forked: the parent may run JAX threads)."""
+    import multiprocessing as mp
+    import queue as queue_mod
+    from concurrent.futures import ProcessPoolExecutor
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(queue,)) as pool:
+        futures = [pool.submit(_worker_write, root, i, num_frames, size, seed, noise_std) for i in indices]
+        pending = set(futures)
+        while pending:
+            try:
+                n = queue.get(timeout=0.2)
+                if bar is not None:
+                    bar.update(n)
+            except queue_mod.Empty:
+                pass
+            pending = {f for f in pending if not f.done()}
+            for f in futures:
+                if f.done() and f.exception() is not None:
+                    for g in futures:
+                        g.cancel()
+                    raise f.exception()
+        while True:  # drain the progress left in the queue
+            try:
+                n = queue.get_nowait()
+            except queue_mod.Empty:
+                break
+            if bar is not None:
+                bar.update(n)
+    return [f.result() for f in futures]

@@ -53,6 +53,11 @@ MATERIALS: tuple[Material, ...] = (
 MATERIAL_INDEX = {m.name: i for i, m in enumerate(MATERIALS)}
 
 
+def wrap(x, period):
+    """``x mod period`` in [0, period] (floored; much faster than ``np.mod`` on float arrays)."""
+    return x - np.floor(x / period) * period
+
+
 def _noise(rng: np.random.Generator, size: int, beta: float, fmin: float = 1.0, fmax: float | None = None) -> np.ndarray:
     """Periodic noise (size, size) float32, zero mean, unit std, power spectrum ~ 1 / f^beta.
 
@@ -103,8 +108,8 @@ def _rgb(col) -> np.ndarray:
 
 def _windows(rng, u, v, tile_m, floor_h, col_w, win_w, win_h, sill, style_glass):
     """Mask (frame, glass) of a window grid; u, v in metres within the tile."""
-    cu = np.mod(u, col_w) - col_w / 2
-    cv_ = np.mod(v, floor_h) - sill
+    cu = wrap(u, col_w) - col_w / 2
+    cv_ = wrap(v, floor_h) - sill
     inner = (np.abs(cu) < win_w / 2) & (cv_ > 0) & (cv_ < win_h)
     frame = (np.abs(cu) < win_w / 2 + 0.08) & (cv_ > -0.08) & (cv_ < win_h + 0.08) & ~inner
     mullion = inner & ((np.abs(cu) < 0.035) | (np.abs(cv_ - win_h * 0.62) < 0.035))
@@ -128,29 +133,29 @@ def _facade(rng: np.random.Generator, style: str) -> np.ndarray:
     fine = _noise2(rng, 1.0, fmin=8)
     if style == "brick":
         row = np.floor(vm / 0.1)
-        shift = np.where(np.mod(row, 2) == 0, 0.0, 0.125)
+        shift = np.where(wrap(row, 2) == 0, 0.0, 0.125)
         col = np.floor((um + shift) / 0.25)
         # per-brick colour variation from a hash of the brick index
-        h = np.mod(np.sin(row * 12.9898 + col * 78.233) * 43758.5453, 1.0).astype(np.float32)
-        mortar = (np.mod(vm, 0.1) < 0.018) | (np.mod(um + shift, 0.25) < 0.018)
+        h = wrap(np.sin(row * 12.9898 + col * 78.233) * 43758.5453, 1.0).astype(np.float32)
+        mortar = (wrap(vm, 0.1) < 0.018) | (wrap(um + shift, 0.25) < 0.018)
         brick = _rgb((0.55, 0.27, 0.2)) * (0.75 + 0.5 * h[..., None]) + 0.04 * noise[..., None]
         wall = np.where(mortar[..., None], _rgb((0.72, 0.7, 0.66)) + 0.03 * fine[..., None], brick)
     elif style == "panel":
-        seam = (np.mod(um, 1.5) < 0.03) | (np.mod(vm, 1.0) < 0.03)
+        seam = (wrap(um, 1.5) < 0.03) | (wrap(vm, 1.0) < 0.03)
         pi = np.floor(um / 1.5) * 7 + np.floor(vm / 1.0)
-        h = np.mod(np.sin(pi * 3.77) * 9187.31, 1.0).astype(np.float32)
+        h = wrap(np.sin(pi * 3.77) * 9187.31, 1.0).astype(np.float32)
         wall = _rgb((0.62, 0.64, 0.66)) * (0.85 + 0.3 * h[..., None]) + 0.03 * noise[..., None]
         wall = np.where(seam[..., None], _rgb((0.25, 0.26, 0.28)), wall)
     elif style == "plaster":
         wall = _rgb((0.86, 0.8, 0.66)) + 0.07 * noise[..., None] + 0.035 * fine[..., None]
-        band = np.abs(np.mod(vm, 3.0) - 0.05) < 0.12
+        band = np.abs(wrap(vm, 3.0) - 0.05) < 0.12
         wall = np.where(band[..., None], _rgb((0.7, 0.64, 0.52)) + 0.03 * fine[..., None], wall)
     else:  # stone
         row = np.floor(vm / 0.5)
-        shift = np.where(np.mod(row, 2) == 0, 0.0, 0.4)
+        shift = np.where(wrap(row, 2) == 0, 0.0, 0.4)
         col = np.floor((um + shift) / 0.8)
-        h = np.mod(np.sin(row * 4.1 + col * 17.7) * 5413.7, 1.0).astype(np.float32)
-        joint = (np.mod(vm, 0.5) < 0.025) | (np.mod(um + shift, 0.8) < 0.025)
+        h = wrap(np.sin(row * 4.1 + col * 17.7) * 5413.7, 1.0).astype(np.float32)
+        joint = (wrap(vm, 0.5) < 0.025) | (wrap(um + shift, 0.8) < 0.025)
         wall = _rgb((0.66, 0.63, 0.58)) * (0.85 + 0.3 * h[..., None]) + 0.05 * noise[..., None] + 0.04 * fine[..., None]
         wall = np.where(joint[..., None], _rgb((0.4, 0.38, 0.35)), wall)
     frame, glass = _windows(rng, um, vm, tile_m, floor_h=3.0, col_w=3.0, win_w=1.3, win_h=1.5, sill=0.9, style_glass=None)
@@ -170,11 +175,11 @@ def _shop(rng: np.random.Generator, variant: int) -> np.ndarray:
     base_col = _rgb((0.35, 0.33, 0.31)) if variant == 0 else _rgb((0.55, 0.2, 0.15))
     wall = base_col + 0.05 * noise[..., None]
     # big shop window 0.4..2.7 m, 4.2 m wide; a door beside it; sign band above
-    cu = np.mod(um, 6.0)
+    cu = wrap(um, 6.0)
     window = (cu > 0.4) & (cu < 4.2) & (vm > 0.4) & (vm < 2.7)
     door = (cu > 4.6) & (cu < 5.6) & (vm > 0.0) & (vm < 2.3)
     sign = (cu > 0.3) & (cu < 5.7) & (vm > 2.85) & (vm < 3.35)
-    letters = sign & (np.mod(um * 3.0, 1.0) < 0.55) & (np.abs(vm - 3.1) < 0.16)
+    letters = sign & (wrap(um * 3.0, 1.0) < 0.55) & (np.abs(vm - 3.1) < 0.16)
     g = _glass(rng, n)
     img = np.where(window[..., None], g + 0.1 * (_noise2(rng, 1.6, fmin=4)[..., None] > 1.0), wall)
     img = np.where(door[..., None], _rgb((0.3, 0.18, 0.1)) + 0.04 * noise[..., None], img)
@@ -198,8 +203,8 @@ def _material_tile(rng: np.random.Generator, name: str) -> np.ndarray:
         u, v = _grid(m)
         um, vm = u * 4.8, v * 4.8
         slab = np.floor(um / 0.6) * 13 + np.floor(vm / 0.6)
-        h = np.mod(np.sin(slab * 1.93) * 3758.5, 1.0).astype(np.float32)
-        gap = (np.mod(um, 0.6) < 0.02) | (np.mod(vm, 0.6) < 0.02)
+        h = wrap(np.sin(slab * 1.93) * 3758.5, 1.0).astype(np.float32)
+        gap = (wrap(um, 0.6) < 0.02) | (wrap(vm, 0.6) < 0.02)
         noise = _noise2(rng, 1.4)
         g = 0.62 + 0.1 * (h - 0.5) + 0.05 * noise
         g = np.where(gap, 0.35, g)
@@ -221,7 +226,7 @@ def _material_tile(rng: np.random.Generator, name: str) -> np.ndarray:
         # near-white base, tinted per car; panel seams and grime
         m = 2 * n
         u, v = _grid(m)
-        seam = (np.abs(np.mod(u * 4.0, 1.3) - 0.65) < 0.012)
+        seam = (np.abs(wrap(u * 4.0, 1.3) - 0.65) < 0.012)
         g = 0.85 + 0.04 * _noise2(rng, 2.4) + 0.02 * _noise2(rng, 0.8, fmin=20)
         g = np.where(seam, 0.45, g)
         return _down(np.clip(np.repeat(g[..., None], 3, axis=2), 0, 1))
@@ -312,28 +317,35 @@ def sample_atlas(atlas: TextureAtlas, material: np.ndarray, u: np.ndarray, v: np
     clipped to the pyramid). Returns (..., 3) float32.
     """
     shape = u.shape
-    material = material.reshape(-1)
-    u = u.reshape(-1)
-    v = v.reshape(-1)
-    level = np.clip(level.reshape(-1), 0.0, atlas.levels - 1.0)
-    l0 = np.floor(level).astype(np.int64)
-    l0 = np.minimum(l0, atlas.levels - 2)
-    frac = (level - l0).astype(np.float32)
-    out = None
-    n = u.shape[0]
     # cv2.remap wants 2-D maps with fewer than 32767 columns
-    cols = 4096
-    rows = -(-n // cols)
-    padn = rows * cols - n
-    for k, weight in ((0, 1.0 - frac), (1, frac)):
+    if len(shape) == 2 and shape[1] < 32767:
+        rows, cols, padn = shape[0], shape[1], 0
+    else:
+        n = int(np.prod(shape))
+        cols = 4096
+        rows = -(-n // cols)
+        padn = rows * cols - n
+
+    def as2d(x):
+        x = x.reshape(-1) if padn or len(shape) != 2 else x
+        return np.pad(x, (0, padn)).reshape(rows, cols) if padn else x.reshape(rows, cols)
+
+    material, u, v = as2d(material), as2d(u), as2d(v)
+    level = np.clip(as2d(level), np.float32(0.0), np.float32(atlas.levels - 1.0))
+    l0 = np.minimum(level.astype(np.int64), atlas.levels - 2)  # level >= 0: truncation is floor
+    frac = (level - l0).astype(np.float32)
+    origin = atlas.origin.reshape(-1, 2)
+    out = None
+    for k in (0, 1):
         lk = l0 + k
-        scale = np.exp2(-lk).astype(np.float32)
+        cell = material * atlas.levels + lk
+        scale = np.exp2(-lk.astype(np.float32))
         size = atlas.size[lk]
-        x = np.mod(u * scale - 0.5, size) + atlas.origin[material, lk, 0]
-        y = np.mod(v * scale - 0.5, size) + atlas.origin[material, lk, 1]
-        mx = np.pad(x.astype(np.float32), (0, padn)).reshape(rows, cols)
-        my = np.pad(y.astype(np.float32), (0, padn)).reshape(rows, cols)
-        s = cv2.remap(atlas.image, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        s = s.reshape(-1, 3)[:n]
-        out = s * weight[:, None] if out is None else out + s * weight[:, None]
+        x = wrap(u * scale - np.float32(0.5), size) + origin[cell, 0]
+        y = wrap(v * scale - np.float32(0.5), size) + origin[cell, 1]
+        s = cv2.remap(atlas.image, x.astype(np.float32), y.astype(np.float32), interpolation=cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE)
+        wk = frac if k == 1 else np.float32(1.0) - frac
+        out = s * wk[..., None] if out is None else out + s * wk[..., None]
+    out = out.reshape(-1, 3)[: int(np.prod(shape))] if padn else out
     return out.reshape(shape + (3,))
