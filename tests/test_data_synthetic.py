@@ -97,6 +97,20 @@ def test_depth_is_exact_against_analytic_planes(atlas, drive):
     assert np.all(depth[-1] > 0)
 
 
+def test_batched_small_faces_equal_face_by_face(atlas, drive):
+    """The vectorised pass over small faces gives the z-buffer of drawing each face alone."""
+    traj, city = drive
+    size = (70, 23)  # not a multiple of the culling tile
+    a = syn.Renderer(city, atlas, syn.kitti_like_intrinsics(size), size)
+    b = syn.Renderer(city, atlas, syn.kitti_like_intrinsics(size), size)
+    b._SMALL = 0  # every face through the one-by-one loop
+    for i in (5, 150):
+        ia, da = a.render(traj.T_world_cam[i])
+        ib, db = b.render(traj.T_world_cam[i])
+        np.testing.assert_array_equal(da, db)
+        np.testing.assert_allclose(ia, ib, atol=1e-6)
+
+
 def test_view_synthesis_reproduces_frame(atlas, drive):
     """Warp frame t+1 into t with GT depth and pose: mean abs error < 0.02 on visible pixels."""
     traj, city = drive

@@ -496,6 +496,7 @@ class Renderer:
     """
 
     _TILE = 8
+    _SMALL = 256  # faces whose screen rectangle has fewer pixels are ray-cast together
 
     def __init__(self, city: City, atlas: TextureAtlas, K, size, max_range_m: float = 250.0, mip_bias: float = 0.5,
                  noise_std: float = 0.0, seed: int = 0):
@@ -641,13 +642,18 @@ class Renderer:
         hi1 = (self.f_hi[faces, 0] - o[oth[:, 0]]).tolist()
         lo2 = (self.f_lo[faces, 1] - o[oth[:, 1]]).tolist()
         hi2 = (self.f_hi[faces, 1] - o[oth[:, 1]]).tolist()
-        ax = ax.tolist()
+        area = (rects[:, 1] - rects[:, 0]) * (rects[:, 3] - rects[:, 2])
+        small = area < self._SMALL
+        ax_list = ax.tolist()
         with np.errstate(divide="ignore", invalid="ignore"):
-            for k, (f, (r0, r1, c0, c1), zmin) in enumerate(zip(faces.tolist(), rects.tolist(), zmins.tolist())):
+            for k, (f, (r0, r1, c0, c1), zmin, is_small) in enumerate(
+                    zip(faces.tolist(), rects.tolist(), zmins.tolist(), small.tolist())):
+                if is_small:
+                    continue
                 tr0, tr1, tc0, tc1 = r0 // TILE, -(-r1 // TILE), c0 // TILE, -(-c1 // TILE)
                 if Zt[tr0:tr1, tc0:tc1].max() <= zmin:
                     continue  # everything in its rectangle is nearer: hidden
-                a = ax[k]
+                a = ax_list[k]
                 b1, b2 = others[a]
                 Zs = Z[r0:r1, c0:c1]
                 t = np.float32(plane_rel[k]) / D[a, r0:r1, c0:c1]
@@ -662,13 +668,54 @@ class Renderer:
                 np.copyto(Zs, t, where=m)
                 np.copyto(Fid[r0:r1, c0:c1], len(drawn) + 2, where=m)
                 drawn.append(f)
-                blk = Zpad[tr0 * TILE:tr1 * TILE, tc0 * TILE:tc1 * TILE]
-                Zt[tr0:tr1, tc0:tc1] = blk.reshape(tr1 - tr0, TILE, tc1 - tc0, TILE).max(axis=(1, 3))
+                if (tr1 - tr0) * (tc1 - tc0) >= 4:
+                    # a stale tile maximum only culls less, so small faces skip the update
+                    blk = Zpad[tr0 * TILE:tr1 * TILE, tc0 * TILE:tc1 * TILE]
+                    Zt[tr0:tr1, tc0:tc1] = blk.reshape(tr1 - tr0, TILE, tc1 - tc0, TILE).max(axis=(1, 3))
+            if small.any():
+                self._raster_small(D, Zpad, Fid, drawn, faces[small], rects[small], ax[small], oth[small],
+                                   np.asarray(plane_rel)[small], np.asarray(lo1)[small], np.asarray(hi1)[small],
+                                   np.asarray(lo2)[small], np.asarray(hi2)[small])
         image = self._shade(D, Z, Fid, np.array(drawn, np.int64), o)
         depth = np.where(np.isfinite(Z), Z, 0.0).astype(np.float32)
         if self.noise_std > 0:
             image = image + self._noise_rng.normal(0.0, self.noise_std, image.shape).astype(np.float32)
         return np.clip(image, 0.0, 1.0), depth
+
+    def _raster_small(self, D, Zpad, Fid, drawn, faces, rects, ax, oth, plane_rel, lo1, hi1, lo2, hi2):
+        """Ray-cast many small faces at once: every (pixel, face) pair of their rectangles in one
+        vectorised pass, the nearest hit per pixel by sorting (after the large faces, so it is
+        the same z-buffer result as drawing them one by one). Zpad: the (padded, contiguous)
+        depth buffer whose top-left (H, W) block is the image."""
+        H, W = Fid.shape
+        Wp = Zpad.shape[1]
+        h = rects[:, 1] - rects[:, 0]
+        w = rects[:, 3] - rects[:, 2]
+        area = h * w
+        start = np.concatenate([[0], np.cumsum(area)[:-1]])
+        k = np.repeat(np.arange(len(faces)), area)
+        j = np.arange(k.shape[0]) - start[k]
+        wk = w[k]
+        row, col = rects[k, 0] + j // wk, rects[k, 2] + j % wk
+        pix = row * W + col
+        pix_z = row * Wp + col
+        Df = D.reshape(3, -1)
+        t = plane_rel.astype(np.float32)[k] / Df[ax[k], pix]
+        p1 = t * Df[oth[k, 0], pix]
+        p2 = t * Df[oth[k, 1], pix]
+        Zf = Zpad.reshape(-1)  # a view: Zpad is contiguous
+        hit = (t > 0.05) & (t < Zf[pix_z]) & (p1 >= lo1[k]) & (p1 <= hi1[k]) & (p2 >= lo2[k]) & (p2 <= hi2[k])
+        if not hit.any():
+            return
+        pix, pix_z, t, k = pix[hit], pix_z[hit], t[hit], k[hit]
+        order = np.lexsort((t, pix))
+        pix, pix_z, t, k = pix[order], pix_z[order], t[order], k[order]
+        first = np.concatenate([[True], pix[1:] != pix[:-1]])
+        pix, pix_z, t, k = pix[first], pix_z[first], t[first], k[first]
+        winners, local = np.unique(k, return_inverse=True)
+        Zf[pix_z] = t
+        Fid.reshape(-1)[pix] = len(drawn) + 2 + local
+        drawn.extend(faces[winners].tolist())
 
     def _face_table(self, drawn: np.ndarray, o: np.ndarray) -> np.ndarray:
         """Per-frame shading attributes (rows, 2 + len(drawn)) float32; column 0 sky, 1 road.
