@@ -71,8 +71,8 @@ def test_trajectory_deterministic():
     assert not np.allclose(a.T_world_cam, c.T_world_cam)
 
 
-def test_depth_is_exact_against_analytic_planes(atlas, drive):
-    """Road pixels: depth = h / (ray . down); independent of the renderer's face loop."""
+def test_depth_backprojects_onto_scene_surfaces(atlas, drive):
+    """Every pixel's depth puts its 3D point on a box or the road; road depth in closed form."""
     traj, city = drive
     W, H = 96, 32
     K = syn.kitti_like_intrinsics((W, H))
@@ -93,6 +93,11 @@ def test_depth_is_exact_against_analytic_planes(atlas, drive):
                     (P[..., None, :] <= boxes[:, 3:] + tol[..., None]), axis=-1).any(-1)
     on_road = np.abs(P[..., 2]) < tol[..., 0]
     assert np.all((inside | on_road)[hit])
+    # road pixels: the ray (float64) meets the plane z = 0 at depth -o_z / (R_world_cam ray)_z
+    road = hit & (np.abs(P[..., 2]) < 1e-3)
+    assert road.mean() > 0.2
+    ref = -T[2, 3] / (rays @ T[2, :3])
+    np.testing.assert_allclose(depth[road], ref[road], rtol=1e-5)
     # sky: a ray above the horizon far from buildings has no depth; the lower image rows see the road
     assert np.all(depth[-1] > 0)
 
