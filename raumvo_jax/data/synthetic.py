@@ -394,6 +394,10 @@ def make_trajectory(seed: int, num_frames: int, kind: str = "loop", city_seed: i
     node_s = np.array(node_s)
     cruise_legs = rng.uniform(7.0, MAX_SPEED, len(node_s) + 1)
     cruise_legs[rng.uniform(size=len(cruise_legs)) < 0.3] = MAX_SPEED
+    # the first circuit of a loop route (4 legs and the way back to the start) is driven briskly
+    # and without stops, so that a sequence of a few hundred frames closes its loop
+    n_loop = 5 if kind == "loop" else 0
+    cruise_legs[:n_loop] = rng.uniform(12.0, MAX_SPEED, min(n_loop, len(cruise_legs)))
     leg_of = np.searchsorted(node_s, s_path)
     k_abs = np.abs(curv)
     v_lim = np.minimum(cruise_legs[leg_of], np.minimum(omega_max / np.maximum(k_abs, 1e-9),
@@ -405,11 +409,12 @@ def make_trajectory(seed: int, num_frames: int, kind: str = "loop", city_seed: i
     for k in range(len(v_env) - 2, -1, -1):
         v_env[k] = min(v_env[k], np.sqrt(v_env[k + 1] ** 2 + 2 * b_max * ds[k]))
     # stops before some intersections (stop line 11 m before the centre) and sometimes mid-block
-    stops = [(sn - 11.0, int(rng.integers(10, 40))) for sn in node_s if rng.uniform() < 0.3]
+    stops = [(sn - 11.0, int(rng.integers(10, 40))) for k, sn in enumerate(node_s)
+             if rng.uniform() < 0.3 and k >= n_loop]
     stops = [st for st in stops if st[0] > 30.0]
     stops.sort()
 
-    v = 0.0 if rng.uniform() < 0.5 else float(v_env[0])
+    v = 0.0 if rng.uniform() < 0.5 and kind != "loop" else float(v_env[0])
     s = 0.0
     dwell = 0
     speeds, ss = [], []
