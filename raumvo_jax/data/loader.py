@@ -183,7 +183,6 @@ class TripletLoader:
         seq = self.sequences[seq_index]
         W, H = self.image_size
         frames = np.stack([resize_image(seq.image(i), (W, H)) for i in (t - 1, t, t + 1)])
-        images = frames.astype(np.float32) * np.float32(1.0 / 255.0)
         K = self._K[seq_index].astype(np.float64)
         N = self.max_matches
         ka = np.zeros((2, N, 2), np.float32)
@@ -206,12 +205,12 @@ class TripletLoader:
         if rng is not None and self.flip:
             do_flip = bool(rng.uniform() < 0.5)
         if do_flip:
-            images, K, _, T = flip_triplet(images, K, (), T)
-            images = np.ascontiguousarray(images)
+            frames, K, _, T = flip_triplet(frames, K, (), T)  # on uint8: cheaper than on float32
             for p in range(2):
                 n = counts[p]
                 ka[p, :n, 0] = (W - 1) - ka[p, :n, 0]
                 kb[p, :n, 0] = (W - 1) - kb[p, :n, 0]
+        images = np.multiply(frames, np.float32(1.0 / 255.0), dtype=np.float32)  # one pass, contiguous
         if rng is not None and self.augment:
             images_aug = apply_color_jitter(images, sample_color_jitter(rng))
         else:
