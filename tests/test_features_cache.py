@@ -23,6 +23,8 @@ def make_sequence(root, name="00", frames=5, size=(128, 96), blank=()):
     """KITTI layout with colour frames panning across one texture by 3 px a frame."""
     folder = root / "sequences" / name / "image_2"
     folder.mkdir(parents=True)
+    p = "500 0 64 0 0 500 48 0 0 0 1 0"
+    (folder.parent / "calib.txt").write_text("".join(f"P{i}: {p}\n" for i in range(4)))
     big = texture(size[1] + 10, size[0] + 3 * frames + 10)
     images = []
     for i in range(frames):
@@ -142,14 +144,15 @@ def test_chunks_of_other_settings_are_not_mixed_in(tmp_path):
 
 def test_bad_sequences_and_files(tmp_path):
     matcher = get_matcher("sift", **SIFT)
-    with pytest.raises(FileNotFoundError, match=r"sequences[/\\]07[/\\]image_2: sequence folder not found"):
+    with pytest.raises(FileNotFoundError, match=r"sequence folder not found: .*sequences[/\\]07"):
         build_match_cache(tmp_path, "07", matcher, progress=False)
     (tmp_path / "sequences" / "08" / "image_2").mkdir(parents=True)
-    with pytest.raises(ValueError, match="no .png images"):
+    (tmp_path / "sequences" / "08" / "calib.txt").write_text("P2: 500 0 64 0 0 500 48 0 0 0 1 0\n")
+    with pytest.raises(ValueError, match=r"sequences[/\\]08[/\\]image_2: no images"):
         build_match_cache(tmp_path, "08", matcher, progress=False)
-    make_sequence(tmp_path, name="09", frames=1)
-    with pytest.raises(ValueError, match="1 frames give no pair at stride 1"):
-        build_match_cache(tmp_path, "09", matcher, progress=False)
+    make_sequence(tmp_path, name="09", frames=2)
+    with pytest.raises(ValueError, match="2 frames give no pair at stride 2"):
+        build_match_cache(tmp_path, "09", matcher, stride=2, progress=False)
     with pytest.raises(FileNotFoundError, match="match cache not found"):
         load_match_cache(tmp_path / "nothing.npz")
     broken = tmp_path / "broken.npz"

@@ -184,26 +184,20 @@ def load_match_cache(path, expect: Mapping[str, Any] | None = None) -> MatchCach
 
 
 class _FrameSource:
-    """Grey frames of ``ROOT/sequences/NN/image_2`` (a private reader; see ``raumvo_jax.data``)."""
+    """Grey frames of ``ROOT/sequences/NN/image_2`` through the project's KITTI reader
+    (``raumvo_jax.data.open_kitti_sequence``, which checks folders, calib and image sizes first)."""
 
     def __init__(self, root, sequence: str, camera: str = "image_2"):
-        folder = pathlib.Path(root) / "sequences" / sequence / camera
-        if not folder.is_dir():
-            raise FileNotFoundError(f"{folder}: sequence folder not found (expected ROOT/sequences/NN/{camera})")
-        self.paths = sorted(folder.glob("*.png"))
-        if not self.paths:
-            raise ValueError(f"{folder}: no .png images in the sequence folder")
-        self.folder = folder
-        self.num_frames = len(self.paths)
+        from raumvo_jax.data import open_kitti_sequence
+
+        self.sequence = open_kitti_sequence(root, sequence, camera=camera, stride=1, min_frames=2)
+        self.num_frames = self.sequence.num_frames
 
     def gray(self, i: int, image_size) -> np.ndarray:
-        image = cv2.imread(str(self.paths[i]), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            raise ValueError(f"{self.paths[i]}: unreadable image")
-        w, h = int(image_size[0]), int(image_size[1])
-        if image.shape != (h, w):
-            image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
-        return image
+        from raumvo_jax.data import resize_image
+
+        rgb = resize_image(self.sequence.image(i), image_size)
+        return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
 
 
 def _atomic_savez(path: pathlib.Path, **arrays) -> None:
@@ -246,7 +240,8 @@ def build_match_cache(root, sequence: str, matcher: Matcher, *, image_size=(640,
                       frames=None) -> pathlib.Path:
     """Compute and store the matches of pairs ``(i, i + stride)`` of one sequence.
 
-    root: KITTI-layout folder (``ROOT/sequences/NN/image_2/*.png``);
+    root: KITTI-layout folder (``ROOT/sequences/NN/image_2/*.png`` and
+    ``calib.txt``, read by ``raumvo_jax.data.open_kitti_sequence``);
     sequence: its name, e.g. ``"00"``; matcher: a :class:`Matcher`
     (``get_matcher("sift")``); image_size: (W, H) every frame is resized to
     (the network size, so the cached pixels are those the training uses);
