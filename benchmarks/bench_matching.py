@@ -6,7 +6,9 @@ does not depend on them; 1024 keypoints, 20 Sinkhorn iterations, 18 GNN
 layers), median over passes that alternate the matchers (A B C A B C ...).
 Compile time of the jitted models is reported apart.
 
-Quality: on the real KITTI-06 frames in ``../shared/data/kitti_odometry``
+Quality on the synthetic world (``raumvo_jax.data.synthesize``, exact poses and
+intrinsics): every consecutive pair of a rendered sequence, through the match
+cache. Quality on the real KITTI-06 frames in ``../shared/data/kitti_odometry``
 (ground-truth motion from ``poses/06.txt``, intrinsics from ``calib/06_calib.txt``):
 matches with confidence >= 0.9 and the fraction of them within 1 px (Sampson
 distance) of the true epipolar geometry, at the native 1226x370 and at the
@@ -59,6 +61,44 @@ def time_pair(matcher, a, b) -> float:
     return (time.perf_counter() - t) * 1e3
 
 
+def synthetic_quality(matchers, num_frames: int) -> dict:
+    """Render a synthetic sequence (``raumvo_jax.data.synthesize``), cache its matches, score them."""
+    import tempfile
+
+    from raumvo_jax.data import open_kitti_sequence, synthesize
+    from raumvo_jax.features import build_match_cache, load_match_cache
+
+    out = {}
+    with tempfile.TemporaryDirectory() as root:
+        t = time.perf_counter()
+        synthesize(root, sequences=[0], num_frames=num_frames, size=(640, 192), seed=0, progress=False)
+        render_s = time.perf_counter() - t
+        seq = open_kitti_sequence(root, "00")
+        print(f"\nsynthetic world: {num_frames} frames at 640x192 rendered in {render_s:.1f} s; "
+              "all consecutive pairs through the match cache")
+        for name, m in matchers.items():
+            t = time.perf_counter()
+            cache = load_match_cache(build_match_cache(root, "00", m, image_size=(640, 192), progress=False))
+            cache_s = time.perf_counter() - t
+            confident = inliers = total = 0
+            for i in range(cache.num_pairs):
+                pair = cache.pair(i)
+                F = fundamental_from_pose(se3.relative(seq.poses[i], seq.poses[i + 1]), seq.K, seq.K)
+                d = sampson_distance(pair.keypoints_a, pair.keypoints_b, F)
+                c = pair.confidence >= 0.9
+                confident += int(c.sum())
+                inliers += int(np.sum(d[c] < 1.0))
+                total += pair.num_matches
+            frac = inliers / max(confident, 1)
+            out[name] = {"pairs": cache.num_pairs, "matches_per_pair": round(total / cache.num_pairs, 1),
+                         "confident_per_pair": round(confident / cache.num_pairs, 1),
+                         "inlier_fraction_confident": round(frac, 4),
+                         "cache_ms_per_pair": round(cache_s * 1e3 / cache.num_pairs, 1)}
+            print(f"  {name:22s} {total / cache.num_pairs:7.1f} matches/pair, {confident / cache.num_pairs:7.1f} "
+                  f"with conf >= 0.9, {frac:.3f} of those < 1 px; cache {out[name]['cache_ms_per_pair']:.1f} ms/pair")
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=pathlib.Path, default=REPO.parent / "shared" / "data")
@@ -66,6 +106,8 @@ def main(argv=None) -> int:
     parser.add_argument("--superpoint-weights", type=pathlib.Path)
     parser.add_argument("--superglue-weights", type=pathlib.Path)
     parser.add_argument("--skip-superglue-timing", action="store_true")
+    parser.add_argument("--synthetic-frames", type=int, default=30,
+                        help="frames of the synthetic sequence scored (0: skip)")
     args = parser.parse_args(argv)
     kitti = args.data / "kitti_odometry"
     frames = kitti / "frames_06"
@@ -136,6 +178,8 @@ def main(argv=None) -> int:
             results["quality"][f"{name} {label} total"] = {
                 "confident": total_conf, "inlier_fraction_confident": round(total_in / max(total_conf, 1), 4)}
             print(f"  {name:22s} {label:9s} {'total':8s} {'':6s} {total_conf:9d} {total_in / max(total_conf, 1):7.3f}")
+    if args.synthetic_frames > 1:
+        results["synthetic"] = synthetic_quality(quality_matchers, args.synthetic_frames)
     print(json.dumps({"benchmark": "matching", **results}))
     return 0
 

@@ -256,11 +256,12 @@ def test_superpoint_superglue_matcher(tmp_path):
     assert settings["num_gnn_layers"] == 2
     assert settings["superglue_weights"].startswith("superglue_outdoor.npz:")
     rng = np.random.default_rng(0)
-    image = rng.uniform(0, 1, (40, 48)).astype(np.float32)
+    wide = rng.uniform(0, 1, (40, 52)).astype(np.float32)
+    image, shifted = wide[:, :48], wide[:, 4:]  # one image size: one SuperPoint compile
     features = matcher.detect(image)
     assert 0 < features.num_keypoints <= 32 and features.descriptors.shape == (features.num_keypoints, 256)
     np.testing.assert_allclose(np.linalg.norm(features.descriptors, axis=1), 1.0, atol=1e-5)
-    m = match_pair(image, np.repeat((image[:, 4:] * 255).astype(np.uint8)[:, :, None], 3, axis=2), matcher)
+    m = match_pair(image, np.repeat(np.round(shifted * 255).astype(np.uint8)[:, :, None], 3, axis=2), matcher)
     assert m.keypoints_a.shape == (m.num_matches, 2) and m.num_matches > 0
     assert np.all((m.confidence >= 0) & (m.confidence <= 1)) and m.confidence.dtype == np.float32
     assert match_pair(np.zeros((40, 48), np.float32), image, matcher).num_matches == 0  # blank: no keypoints

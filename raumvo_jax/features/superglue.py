@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import hashlib
 import pathlib
-from functools import partial
 from typing import Any, NamedTuple, Sequence
 
 import flax.linen as nn
@@ -288,8 +287,8 @@ class SuperGlueMatcher:
             "sinkhorn_iterations": int(sinkhorn_iterations), "match_threshold": float(match_threshold),
             "num_gnn_layers": len(layers),
         }
-        self._detect = jax.jit(partial(self.superpoint.apply))
-        self._match = jax.jit(partial(self.superglue.apply))
+        self._detect = jax.jit(self.superpoint.apply)
+        self._match = jax.jit(self.superglue.apply)
 
     @property
     def settings(self) -> dict[str, Any]:
