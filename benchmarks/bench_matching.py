@@ -78,7 +78,9 @@ def synthetic_quality(matchers, num_frames: int) -> dict:
               "all consecutive pairs through the match cache")
         for name, m in matchers.items():
             t = time.perf_counter()
-            cache = load_match_cache(build_match_cache(root, "00", m, image_size=(640, 192), progress=False))
+            folder = pathlib.Path(root) / "matches" / name.replace("+", "_")  # one cache folder per matcher
+            cache = load_match_cache(build_match_cache(root, "00", m, image_size=(640, 192), out_dir=folder,
+                                                       progress=False))
             cache_s = time.perf_counter() - t
             confident = inliers = total = 0
             for i in range(cache.num_pairs):
@@ -106,6 +108,7 @@ def main(argv=None) -> int:
     parser.add_argument("--superpoint-weights", type=pathlib.Path)
     parser.add_argument("--superglue-weights", type=pathlib.Path)
     parser.add_argument("--skip-superglue-timing", action="store_true")
+    parser.add_argument("--only-synthetic", action="store_true", help="skip the speed and KITTI parts")
     parser.add_argument("--synthetic-frames", type=int, default=30,
                         help="frames of the synthetic sequence scored (0: skip)")
     args = parser.parse_args(argv)
@@ -115,6 +118,10 @@ def main(argv=None) -> int:
         raise SystemExit(f"{frames}: KITTI-06 frames not found (pass --data)")
 
     matchers = {"sift": get_matcher("sift"), "orb": get_matcher("orb")}
+    if args.only_synthetic:
+        results = {"synthetic": synthetic_quality(matchers, args.synthetic_frames)}
+        print(json.dumps({"benchmark": "matching", **results}))
+        return 0
     if not args.skip_superglue_timing:
         matchers["superpoint+superglue (random weights)"] = get_matcher("superpoint+superglue", random_seed=0)
     a_full, b_full = load_rgb(frames / PAIRS[2][0]), load_rgb(frames / PAIRS[2][1])
