@@ -176,10 +176,11 @@ def main(argv=None) -> int:
                 total_conf += n_conf
                 total_in += int(np.sum(d[confident] < 1.0))
                 label = f"{size[0]}x{size[1]}" if size else f"{native[0]}x{native[1]}"
-                results["quality"][f"{name} {label} {ia}-{ib}"] = {
+                kind = "colour" if "color" in fa else "grey"
+                results["quality"][f"{name} {label} {ia}-{ib} {kind}"] = {
                     "matches": matches.num_matches, "confident": n_conf, "inlier_fraction_confident": round(inl, 4),
                     "inlier_fraction_all": round(inl_all, 4)}
-                print(f"  {name:22s} {label:9s} {ia:>3d}-{ib:<4d} {matches.num_matches:6d} {n_conf:9d} {inl:7.3f} "
+                print(f"  {name:22s} {label:9s} {ia:>3d}-{ib:<3d}{kind[0]} {matches.num_matches:6d} {n_conf:9d} {inl:7.3f} "
                       f"{inl_all:9.3f}")
             label = f"{size[0]}x{size[1]}" if size else "native"
             results["quality"][f"{name} {label} total"] = {
