@@ -1,0 +1,39 @@
+"""F2F: the frame-to-frame rotation of Kneip and Lynen, batched and differentiable.
+
+Public API (stable; names may grow):
+- :func:`solve_f2f` -> :class:`F2FResult`, :class:`Robust` (optional robust kernel);
+- starts: :func:`identity_start`, :func:`rotation_start` (pose network),
+  :func:`constant_motion_start`;
+- inputs: :func:`bearings_from_matches`, :func:`weights_from_confidence`;
+- the cost in closed form for checks: :func:`epipolar_moment`,
+  :func:`moment_matrix`, :func:`eigenvalue_cost`;
+- two-view baselines (OpenCV) in :mod:`raumvo_jax.f2f.baselines`; synthetic
+  scenes in :mod:`raumvo_jax.f2f.synthetic`.
+"""
+
+from raumvo_jax.f2f._bearings import bearings_from_matches, weights_from_confidence
+from raumvo_jax.f2f._solve import (
+    F2FResult,
+    Robust,
+    constant_motion_start,
+    eigenvalue_cost,
+    epipolar_moment,
+    identity_start,
+    moment_matrix,
+    rotation_start,
+    solve_f2f,
+)
+
+__all__ = [
+    "F2FResult",
+    "Robust",
+    "solve_f2f",
+    "identity_start",
+    "rotation_start",
+    "constant_motion_start",
+    "bearings_from_matches",
+    "weights_from_confidence",
+    "epipolar_moment",
+    "moment_matrix",
+    "eigenvalue_cost",
+]

@@ -1,0 +1,356 @@
+"""F2F solver: closed-form cost, convergence, bad input, gradients, adjoints, robust kernel.
+
+Compiles are the cost here (optimistix's LM takes seconds to compile), so all
+float64 tests share one shape (B = 8 pairs, N = 40 matches) and a handful of
+jitted functions built once per module.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from raumvo_jax import f2f
+from raumvo_jax.f2f import _solve
+from raumvo_jax.f2f.synthetic import make_two_view_scenes, perturb_rotation, rotation_error_deg
+from raumvo_jax.geometry import so3
+
+B, N = 8, 40
+TIGHT = dict(rtol=1e-10, atol=1e-10, max_steps=100)
+
+
+def _bearings(scenes):
+    fa = f2f.bearings_from_matches(scenes.keypoints_a, scenes.K)
+    fb = f2f.bearings_from_matches(scenes.keypoints_b, scenes.K)
+    return fa, fb
+
+
+def _solver(robust=None, adjoint="implicit", max_steps=TIGHT["max_steps"]):
+    # solve_f2f jits itself per configuration: equal arguments share one compile.
+    kw = dict(TIGHT, max_steps=max_steps)
+    return functools.partial(f2f.solve_f2f, adjoint=adjoint, robust=robust, **kw)
+
+
+def _loss(result):
+    """A scalar per pair touching every differentiable output, masked by validity."""
+    c = jnp.asarray([1.0, -2.0, 3.0], result.rotation.dtype)
+    per_pair = (
+        jnp.sum(result.log_rotation * c[None], -1)
+        + jnp.sum(result.translation * c[None], -1)
+        + 1e2 * result.min_eigenvalue
+    )
+    return jnp.sum(jnp.where(result.rotation_valid, per_pair, 0.0))
+
+
+@functools.lru_cache(maxsize=None)
+def _solve_and_grad(adjoint="implicit", max_steps=TIGHT["max_steps"]):
+    """jit(vmap(value_and_grad)) of the per-pair loss: one compile gives the solve
+    (aux), the loss and its gradient w.r.t. (bearings_a, bearings_b, R_init, weights)."""
+
+    def one(fa, fb, R0, w):
+        res = f2f.solve_f2f(fa[None], fb[None], R0[None], w[None], adjoint=adjoint, **dict(TIGHT, max_steps=max_steps))
+        return _loss(res), jax.tree_util.tree_map(lambda x: x[0], res)
+
+    return jax.jit(jax.vmap(jax.value_and_grad(one, argnums=(0, 1, 2, 3), has_aux=True)))
+
+
+def _run(fa, fb, R0, w=None, **kw):
+    """(result, loss per pair, grads) from the shared compiled function."""
+    w = np.ones(np.shape(fa)[:2]) if w is None else w
+    (loss, res), grads = _solve_and_grad(**kw)(*(jnp.asarray(x, jnp.float64) for x in (fa, fb, R0, w)))
+    return res, np.asarray(loss), [np.asarray(g) for g in grads]
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return make_two_view_scenes(B, N, rng=np.random.default_rng(0), noise_px=0.5)
+
+
+@pytest.fixture(scope="module")
+def clean_scenes():
+    return make_two_view_scenes(B, N, rng=np.random.default_rng(1), noise_px=0.0)
+
+
+# ---------------------------------------------------------------------------
+# The closed form (the lead's claim, checked in float64).
+
+
+def test_compact_cost_equals_eigenvalue_cost_and_gauss_newton_matrix():
+    rng = np.random.default_rng(2)
+    n = 30
+    fa = rng.normal(size=(n, 3)) + np.array([0, 0, 3.0])
+    fb = rng.normal(size=(n, 3)) + np.array([0, 0, 3.0])
+    fa /= np.linalg.norm(fa, axis=-1, keepdims=True)
+    fb /= np.linalg.norm(fb, axis=-1, keepdims=True)
+    w = rng.uniform(0.1, 2.0, n)
+    R = so3.exp(rng.normal(size=3) * 0.3)
+    t = rng.normal(size=3)
+    t /= np.linalg.norm(t)
+    # Direct per-match quantities in numpy.
+    normals = np.cross(fa, fb @ R.T)
+    M_direct = np.einsum("n,ni,nj->ij", w, normals, normals)
+    cost_direct = np.sum(w * (normals @ t) ** 2)
+    E = so3.hat(t) @ R
+    epipolar = np.einsum("ni,ij,nj->n", fa, E, fb)
+    np.testing.assert_allclose(np.abs(epipolar), np.abs(normals @ t), rtol=1e-12, atol=1e-14)
+    A = np.asarray(f2f.epipolar_moment(jnp.asarray(fa), jnp.asarray(fb), jnp.asarray(w)))
+    np.testing.assert_allclose(E.reshape(9) @ A @ E.reshape(9), cost_direct, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(_solve._moment_from_epipolar(jnp.asarray(A), jnp.asarray(R))), M_direct, rtol=1e-11, atol=1e-14)
+    evals, evecs = np.linalg.eigh(M_direct)
+    np.testing.assert_allclose(float(f2f.eigenvalue_cost(jnp.asarray(fa), jnp.asarray(fb), jnp.asarray(R), jnp.asarray(w))), evals[0], rtol=1e-12)
+    t_min = evecs[:, 0]
+    np.testing.assert_allclose(np.sum(w * (normals @ t_min) ** 2), evals[0], rtol=1e-10)
+
+    # Gauss-Newton matrices agree: compact residuals vs N per-match residuals in the chart.
+    L = jnp.linalg.cholesky(jnp.asarray(A) + 1e-9 * jnp.eye(9))
+    t0 = jnp.asarray(t)
+    basis = _solve._tangent_basis(t0)
+    args = (L, jnp.asarray(R), t0, basis)
+    y = jnp.asarray(rng.normal(size=5) * 0.05)
+
+    def per_match(y):
+        Ry, ty = _solve._chart(y, jnp.asarray(R), t0, basis)
+        return jnp.sqrt(jnp.asarray(w)) * (jnp.cross(jnp.asarray(fa), jnp.asarray(fb) @ Ry.T) @ ty)
+
+    Jc = jax.jacfwd(_solve._residuals)(y, args)
+    Jn = jax.jacfwd(per_match)(y)
+    np.testing.assert_allclose(np.asarray(Jc.T @ Jc), np.asarray(Jn.T @ Jn), rtol=1e-6, atol=1e-9)
+    r_c = _solve._residuals(y, args)
+    np.testing.assert_allclose(float(r_c @ r_c), float(per_match(y) @ per_match(y)) + 2e-9, rtol=1e-9)
+    # The chart stays on the sphere.
+    np.testing.assert_allclose(float(jnp.linalg.norm(_solve._chart(y, jnp.asarray(R), t0, basis)[1])), 1.0, rtol=1e-14)
+
+
+# ---------------------------------------------------------------------------
+# Convergence and outputs.
+
+
+def test_noise_free_recovers_pose_exactly(clean_scenes):
+    fa, fb = _bearings(clean_scenes)
+    R0 = perturb_rotation(clean_scenes.R_a_b, 8.0, np.random.default_rng(3))
+    res, _, _ = _run(fa, fb, R0)
+    err = rotation_error_deg(np.asarray(res.rotation), clean_scenes.R_a_b)
+    assert np.all(err < 1e-5), err
+    t_gt = clean_scenes.t_a_b / np.linalg.norm(clean_scenes.t_a_b, axis=-1, keepdims=True)
+    # Sign included: cheirality picks +t_a_b.
+    np.testing.assert_allclose(np.asarray(res.translation), t_gt, atol=1e-5)
+    assert np.all(np.asarray(res.success))
+    assert np.all(np.asarray(res.min_eigenvalue) < 1e-10)
+    assert np.all(np.asarray(res.eigenvalue_ratio) < 1e-6)
+    np.testing.assert_allclose(np.asarray(res.log_rotation), so3.log(np.asarray(res.rotation)), atol=1e-12)
+    assert res.num_steps.dtype == jnp.int32 and np.all(np.asarray(res.num_valid) == N)
+
+
+def test_noisy_solution_is_a_minimum_of_the_direct_eigenvalue_cost(scenes):
+    fa, fb = (jnp.asarray(x) for x in _bearings(scenes))
+    R0 = jnp.asarray(np.broadcast_to(np.eye(3), (B, 3, 3)))
+    res, _, _ = _run(fa, fb, R0)
+    assert np.all(np.asarray(res.success))
+    w = jnp.ones((B, N))
+    cost = lambda R: np.asarray(f2f.eigenvalue_cost(fa, fb, R, w))  # noqa: E731
+    c0 = cost(res.rotation)
+    np.testing.assert_allclose(np.asarray(res.min_eigenvalue), c0, rtol=1e-8)
+    # Central differences of the O(N) eigenvalue cost: gradient ~ 0, all perturbations cost more.
+    h = 1e-5
+    rng = np.random.default_rng(4)
+    for axis in np.eye(3):
+        plus = cost(res.rotation @ so3.exp(jnp.asarray(h * axis)))
+        minus = cost(res.rotation @ so3.exp(jnp.asarray(-h * axis)))
+        grad = (plus - minus) / (2 * h)
+        curvature = (plus + minus - 2 * c0) / h**2
+        assert np.all(np.abs(grad) < 1e-5 * np.maximum(curvature, 1e-12) + 1e-12), (grad, curvature)
+        assert np.all(curvature > 0)
+    for _ in range(4):
+        d = perturb_rotation(np.asarray(res.rotation), 0.05, rng)
+        assert np.all(cost(jnp.asarray(d)) > c0)
+    err = rotation_error_deg(np.asarray(res.rotation), scenes.R_a_b)
+    assert np.all(err < 1.0), err
+
+
+def test_float32_stays_float32_and_matches_float64_and_stop_has_no_gradient(scenes):
+    fa, fb = _bearings(scenes)
+    R0 = perturb_rotation(scenes.R_a_b, 5.0, np.random.default_rng(5))
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+
+    def loss(fa, fb, R0):
+        res = f2f.solve_f2f(fa, fb, R0, adjoint="stop")
+        return _loss(res), res
+
+    (_, res32), g = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))(f32(fa), f32(fb), f32(R0))
+    res64, _, _ = _run(fa, fb, R0)
+    assert res32.rotation.dtype == jnp.float32 and res32.translation.dtype == jnp.float32
+    assert all(x.dtype == jnp.float32 and np.all(np.asarray(x) == 0) for x in g)
+    assert np.all(np.asarray(res32.success))
+    gap = rotation_error_deg(np.asarray(res32.rotation, np.float64), np.asarray(res64.rotation))
+    assert np.all(gap < 2e-3), gap
+
+
+def test_pure_rotation_rotation_valid_translation_flagged():
+    sc = make_two_view_scenes(B, N, rng=np.random.default_rng(6), noise_px=0.5, motion="rotation")
+    fa, fb = _bearings(sc)
+    res, _, grads = _run(fa, fb, perturb_rotation(sc.R_a_b, 3.0, np.random.default_rng(7)))
+    assert all(np.all(np.isfinite(g)) for g in grads)
+    assert np.all(np.asarray(res.rotation_valid))
+    assert not np.any(np.asarray(res.translation_valid)) and not np.any(np.asarray(res.success))
+    assert np.all(rotation_error_deg(np.asarray(res.rotation), sc.R_a_b) < 0.5)
+    assert np.all(np.asarray(res.eigenvalue_ratio) > 0.05)
+
+
+def _bad_batch(scenes):
+    """Pair 0 good; 1: 7 valid matches; 2: all weights 0; 3: NaN bearings everywhere;
+    4: zero-length bearings (half) and inf (rest); 5: non-rotation start (scaled and sheared);
+    6: NaN start; 7: good with NaN / zero padding (weight 0) on half the matches."""
+    fa, fb = (np.array(x) for x in _bearings(scenes))
+    w = np.ones((B, N))
+    R0 = np.array(perturb_rotation(scenes.R_a_b, 3.0, np.random.default_rng(8)))
+    w[1, 7:] = 0.0
+    w[2] = 0.0
+    fa[3] = np.nan
+    fa[4, : N // 2] = 0.0
+    fb[4, N // 2 :] = np.inf
+    R0[5] = 1.7 * R0[5] + 0.1 * np.arange(9).reshape(3, 3)
+    R0[6, 0, 0] = np.nan
+    fa[7, N // 2 :] = np.nan
+    fb[7, N // 2 :] = 0.0
+    w[7, N // 2 :] = 0.0
+    return fa, fb, R0, w
+
+
+def test_bad_input_gives_flags_and_finite_outputs(scenes):
+    fa, fb, R0, w = _bad_batch(scenes)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        f2f.solve_f2f(jnp.asarray(fa[5:6]), jnp.asarray(fb[5:6]), jnp.asarray(R0[5:6]), **TIGHT)
+    assert any("re-orthonormalised" in str(c.message) for c in caught)
+    res, _, grads = _run(fa, fb, R0, w)
+    for name, value in res._asdict().items():
+        assert np.all(np.isfinite(np.asarray(value, np.float64))), name
+    ok = np.asarray(res.rotation_valid)
+    np.testing.assert_array_equal(ok, [True, False, False, False, False, True, False, True])
+    np.testing.assert_array_equal(np.asarray(res.num_valid), [N, 7, 0, 0, 0, N, N, N // 2])
+    err = rotation_error_deg(np.asarray(res.rotation), scenes.R_a_b)
+    assert err[0] < 1 and err[5] < 1 and err[7] < 1.5, err
+    assert np.all(so3.orthonormality_error(np.asarray(res.rotation))[0] < 1e-9)
+    # Gradients of the validity-masked loss are finite everywhere and zero for the failed pairs.
+    for g in grads:
+        assert np.all(np.isfinite(g))
+        assert np.all(g[~ok] == 0)
+    # Padding (weight 0 or invalid bearings) gets exactly zero gradient.
+    assert np.all(grads[0][7, N // 2 :] == 0) and np.all(grads[1][7, N // 2 :] == 0)
+    assert np.all(grads[3][7, N // 2 :] == 0)
+    assert np.any(grads[0][0] != 0) and np.any(grads[3][0] != 0)
+
+
+def test_padding_changes_nothing(scenes):
+    fa, fb = (np.asarray(x) for x in _bearings(scenes))
+    rng = np.random.default_rng(9)
+    keep = N // 2
+    # The same 20 matches, padded to N with junk (random bearings, weight 0).
+    fa_p, fb_p = fa.copy(), fb.copy()
+    fa_p[:, keep:] = rng.normal(size=(B, N - keep, 3))
+    w = np.ones((B, N))
+    w[:, keep:] = 0.0
+    fa_ref = np.concatenate([fa[:, :keep], fa[:, :keep]], 1)
+    fb_ref = np.concatenate([fb[:, :keep], fb[:, :keep]], 1)
+    R0 = jnp.asarray(perturb_rotation(scenes.R_a_b, 3.0, rng))
+    padded, _, _ = _run(fa_p, fb_p, R0, w)
+    doubled, _, _ = _run(fa_ref, fb_ref, R0)  # the same matches twice: the same minimiser
+    np.testing.assert_allclose(np.asarray(padded.rotation), np.asarray(doubled.rotation), atol=1e-8)
+    np.testing.assert_allclose(2 * np.asarray(padded.min_eigenvalue), np.asarray(doubled.min_eigenvalue), rtol=1e-6, atol=1e-14)
+
+
+# ---------------------------------------------------------------------------
+# Gradients.
+
+
+def test_gradients_match_finite_differences_through_pixels_intrinsics_weights(scenes):
+    """Reverse-mode gradients vs central differences along random directions in
+    (keypoints_a, keypoints_b, K, weights); bearings via bearings_from_matches."""
+    rng = np.random.default_rng(10)
+    R0 = np.asarray(scenes.R_a_b)
+    w = rng.uniform(0.5, 1.5, (B, N))
+    inputs = [np.asarray(scenes.keypoints_a), np.asarray(scenes.keypoints_b), np.asarray(scenes.K), w]
+
+    def bearings(kpa, kpb, K):
+        return f2f.bearings_from_matches(kpa, K), f2f.bearings_from_matches(kpb, K)
+
+    def loss_and_grads(kpa, kpb, K, w):
+        (fa, fb), pull = jax.vjp(bearings, *(jnp.asarray(x) for x in (kpa, kpb, K)))
+        _, loss, g = _run(fa, fb, R0, w)
+        g_kpa, g_kpb, g_K = pull((jnp.asarray(g[0]), jnp.asarray(g[1])))
+        return loss.sum(), [np.asarray(g_kpa), np.asarray(g_kpb), np.asarray(g_K), g[3]]
+
+    _, grads = loss_and_grads(*inputs)
+    for which, eps in ((0, 1e-3), (1, 1e-3), (2, 1e-3), (3, 1e-3)):
+        d = rng.normal(size=inputs[which].shape)
+        if which == 2:
+            d = d * np.array([[1.0, 0, 1], [0, 1, 1], [0, 0, 0]])  # fx, fy, cx, cy only
+        plus = list(inputs)
+        minus = list(inputs)
+        plus[which] = inputs[which] + eps * d
+        minus[which] = inputs[which] - eps * d
+        fd = (loss_and_grads(*plus)[0] - loss_and_grads(*minus)[0]) / (2 * eps)
+        np.testing.assert_allclose(np.sum(grads[which] * d), fd, rtol=1e-4, atol=1e-8, err_msg=f"input {which}")
+
+
+def test_vmapped_grad_equals_batched_grad(scenes):
+    """jit(vmap(grad)) per pair (the shared function) equals grad of the batched call."""
+    fa, fb = (jnp.asarray(x) for x in _bearings(scenes))
+    R0 = jnp.asarray(scenes.R_a_b)
+    _, _, per_pair = _run(fa, fb, R0)
+    batched = jax.grad(lambda fa: _loss(_solver()(fa, fb, R0)))(fa)
+    np.testing.assert_allclose(per_pair[0], np.asarray(batched), rtol=1e-6, atol=1e-8)
+
+
+# ---------------------------------------------------------------------------
+# Helpers and argument checks.
+
+
+def test_bearings_and_weights_helpers():
+    K = np.array([[[500.0, 0, 320], [0, 400, 240], [0, 0, 1]]])
+    kp = np.array([[[320.0, 240.0], [820.0, 640.0]]])
+    f = f2f.bearings_from_matches(kp, K)
+    np.testing.assert_allclose(f[0, 0], [0, 0, 1])
+    np.testing.assert_allclose(f[0, 1], np.array([1.0, 1.0, 1.0]) / np.sqrt(3))
+    w = f2f.weights_from_confidence(np.array([0.95, 0.9, 0.2, np.nan], np.float32))
+    np.testing.assert_array_equal(w, [1, 0, 0, 0])
+    assert w.dtype == np.float32
+    with pytest.raises(ValueError, match="threshold"):
+        f2f.weights_from_confidence(np.ones(3), threshold=2.0)
+
+
+def test_start_helpers():
+    I = f2f.identity_start(2, jnp.float64)
+    assert I.shape == (2, 3, 3) and np.allclose(I, np.eye(3))
+    omega = np.array([[0.1, 0.2, 0.3], [0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(f2f.rotation_start(jnp.asarray(omega)), so3.exp(omega), atol=1e-12)
+    pose = np.concatenate([np.ones((2, 3)), omega], -1)
+    np.testing.assert_allclose(f2f.rotation_start(jnp.asarray(pose)), so3.exp(omega), atol=1e-12)
+    prev = jnp.asarray(so3.exp(omega))
+    out = f2f.constant_motion_start(prev, jnp.asarray([False, True]), fallback=jnp.asarray(so3.exp(-omega)))
+    np.testing.assert_allclose(out[0], so3.exp(-omega[0]), atol=1e-12)
+    np.testing.assert_allclose(out[1], prev[1])
+    with pytest.raises(ValueError, match="rotation_or_vector"):
+        f2f.rotation_start(jnp.ones((2, 4)))
+
+
+def test_argument_errors():
+    fa = jnp.ones((2, 10, 3))
+    R0 = jnp.broadcast_to(jnp.eye(3), (2, 3, 3))
+    with pytest.raises(ValueError, match="'bearings_b'"):
+        f2f.solve_f2f(fa, jnp.ones((2, 9, 3)), R0)
+    with pytest.raises(ValueError, match="'R_init'"):
+        f2f.solve_f2f(fa, fa, R0[:1])
+    with pytest.raises(ValueError, match="'weights'"):
+        f2f.solve_f2f(fa, fa, R0, jnp.ones((2, 9)))
+    with pytest.raises(ValueError, match="'adjoint'"):
+        f2f.solve_f2f(fa, fa, R0, adjoint="magic")
+    with pytest.raises(ValueError, match="'robust'"):
+        f2f.solve_f2f(fa, fa, R0, robust=3)
+    with pytest.raises(ValueError, match="'kernel'"):
+        f2f.Robust("tukey")
