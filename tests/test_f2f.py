@@ -39,12 +39,11 @@ def _solver(robust=None, adjoint="implicit", max_steps=TIGHT["max_steps"]):
 def _loss(result):
     """A scalar per pair touching every differentiable output, masked by validity."""
     c = jnp.asarray([1.0, -2.0, 3.0], result.rotation.dtype)
-    per_pair = (
-        jnp.sum(result.log_rotation * c[None], -1)
-        + jnp.sum(result.translation * c[None], -1)
-        + 1e2 * result.min_eigenvalue
+    rotation_part = jnp.sum(result.log_rotation * c[None], -1) + 1e2 * result.min_eigenvalue
+    translation_part = jnp.sum(result.translation * c[None], -1)
+    return jnp.sum(
+        jnp.where(result.rotation_valid, rotation_part, 0.0) + jnp.where(result.translation_valid, translation_part, 0.0)
     )
-    return jnp.sum(jnp.where(result.rotation_valid, per_pair, 0.0))
 
 
 @functools.lru_cache(maxsize=None)
@@ -305,6 +304,68 @@ def test_vmapped_grad_equals_batched_grad(scenes):
     _, _, per_pair = _run(fa, fb, R0)
     batched = jax.grad(lambda fa: _loss(_solver()(fa, fb, R0)))(fa)
     np.testing.assert_allclose(per_pair[0], np.asarray(batched), rtol=1e-6, atol=1e-8)
+
+
+def test_unrolled_adjoint_truncated_reaches_start_and_matches_finite_differences(scenes):
+    fa, fb = _bearings(scenes)
+    R0 = np.asarray(perturb_rotation(scenes.R_a_b, 2.0, np.random.default_rng(11)))
+    _, _, g_imp = _run(fa, fb, R0)
+    res, loss, g = _run(fa, fb, R0, adjoint="unrolled", max_steps=3)
+    assert np.all(np.asarray(res.rotation_valid)) and np.all(np.asarray(res.num_steps) == 3)
+    omega = np.array([0.3, -0.2, 0.1])
+    tangent = R0 @ so3.hat(omega)
+    # The implicit adjoint ignores the start (a converged solve does not depend on it) ...
+    assert np.all(np.abs(np.sum(g_imp[2] * tangent, axis=(-2, -1))) < 1e-6)
+    # ... three unrolled steps do, and match central differences along a rotation of R0.
+    # A truncated LM is only piecewise smooth (a step accepted or rejected), so
+    # pairs where two step sizes disagree (a kink within h) are left out; most are smooth.
+    along = np.sum(g[2] * tangent, axis=(-2, -1))
+    assert np.all(np.abs(along) > 1e-3), along
+
+    def rotated(h):
+        return fa, fb, R0 @ so3.exp(h * omega)
+
+    d = np.random.default_rng(12).normal(size=fa.shape)
+
+    def moved(h):
+        return fa + h * d, fb, R0
+
+    for make, analytic in ((rotated, along), (moved, np.sum(g[0] * d, axis=(-2, -1)))):
+        fd_a = _central_unrolled(make, 1e-6)
+        fd_b = _central_unrolled(make, 1e-7)
+        smooth = np.abs(fd_a - fd_b) < 1e-3 * (1 + np.abs(fd_a))
+        assert smooth.sum() >= B - 2, (fd_a, fd_b)
+        np.testing.assert_allclose(analytic[smooth], fd_a[smooth], rtol=1e-4, atol=1e-6)
+
+
+def _central_unrolled(make, h):
+    _, lp, _ = _run(*make(h), adjoint="unrolled", max_steps=3)
+    _, lm, _ = _run(*make(-h), adjoint="unrolled", max_steps=3)
+    return (lp - lm) / (2 * h)
+
+
+# ---------------------------------------------------------------------------
+# Robust kernel.
+
+
+def test_robust_kernel_keeps_clean_solutions_and_reduces_outlier_error(scenes):
+    fa, fb = (jnp.asarray(x) for x in _bearings(scenes))
+    R0 = jnp.asarray(np.broadcast_to(np.eye(3), (B, 3, 3)))
+    robust_solve = _solver(robust=f2f.Robust("cauchy", iterations=5), adjoint="stop")
+    plain, _, _ = _run(fa, fb, R0)
+    robust = robust_solve(fa, fb, R0)
+    assert np.all(np.asarray(robust.rotation_valid))
+    gap = rotation_error_deg(np.asarray(robust.rotation), np.asarray(plain.rotation))
+    assert np.all(gap < 0.1), gap
+    sc = make_two_view_scenes(B, N, rng=np.random.default_rng(12), noise_px=0.5, outlier_fraction=0.3)
+    fa, fb = (jnp.asarray(x) for x in _bearings(sc))
+    plain, _, _ = _run(fa, fb, R0)
+    robust = robust_solve(fa, fb, R0)
+    e_plain = rotation_error_deg(np.asarray(plain.rotation), sc.R_a_b)
+    e_robust = rotation_error_deg(np.asarray(robust.rotation), sc.R_a_b)
+    # With 30% uniform outliers the IRLS fixed point is still biased (see the
+    # closing note): assert the improvement, not the target.
+    assert np.median(e_robust) < 0.8 * np.median(e_plain), (e_robust, e_plain)
 
 
 # ---------------------------------------------------------------------------
