@@ -331,21 +331,31 @@ def sample_atlas(atlas: TextureAtlas, material: np.ndarray, u: np.ndarray, v: np
         return np.pad(x, (0, padn)).reshape(rows, cols) if padn else x.reshape(rows, cols)
 
     material, u, v = as2d(material), as2d(u), as2d(v)
-    level = np.clip(as2d(level), np.float32(0.0), np.float32(atlas.levels - 1.0))
-    l0 = np.minimum(level.astype(np.int64), atlas.levels - 2)  # level >= 0: truncation is floor
-    frac = (level - l0).astype(np.float32)
-    origin = atlas.origin.reshape(-1, 2)
-    out = None
+    L = atlas.levels
+    level = np.clip(as2d(level), np.float32(0.0), np.float32(L - 1.0))
+    l0 = np.minimum(level.astype(np.intp), L - 2)  # level >= 0: truncation is floor
+    frac = level - l0.astype(np.float32)
+    cell = material.astype(np.intp, copy=False) * L
+    cell += l0
+    # wrap once, in tiles: texel x of level k is q * size_k - 0.5 with q in [0, 1), and the
+    # wrapped padding covers the half texel below 0, so no per-level wrap is needed
+    qu = u * np.float32(1.0 / TILE)
+    qu -= np.floor(qu)
+    qv = v * np.float32(1.0 / TILE)
+    qv -= np.floor(qv)
+    size = np.tile(atlas.size.astype(np.float32), len(atlas.tile_m))
+    corner = atlas.origin.reshape(-1, 2) - np.float32(0.5)
+    # both levels in one remap: rows [0, rows) level l0, rows [rows, 2 rows) level l0 + 1
+    mapx = np.empty((2 * rows, cols), np.float32)
+    mapy = np.empty((2 * rows, cols), np.float32)
     for k in (0, 1):
-        lk = l0 + k
-        cell = material * atlas.levels + lk
-        scale = np.exp2(-lk.astype(np.float32))
-        size = atlas.size[lk]
-        x = wrap(u * scale - np.float32(0.5), size) + origin[cell, 0]
-        y = wrap(v * scale - np.float32(0.5), size) + origin[cell, 1]
-        s = cv2.remap(atlas.image, x.astype(np.float32), y.astype(np.float32), interpolation=cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_REPLICATE)
-        wk = frac if k == 1 else np.float32(1.0) - frac
-        out = s * wk[..., None] if out is None else out + s * wk[..., None]
+        c = cell if k == 0 else cell + 1
+        s = size.take(c)
+        np.multiply(qu, s, out=mapx[k * rows:(k + 1) * rows])
+        mapx[k * rows:(k + 1) * rows] += corner[:, 0].take(c)
+        np.multiply(qv, s, out=mapy[k * rows:(k + 1) * rows])
+        mapy[k * rows:(k + 1) * rows] += corner[:, 1].take(c)
+    both = cv2.remap(atlas.image, mapx, mapy, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = cv2.blendLinear(both[:rows], both[rows:], np.float32(1.0) - frac, frac)
     out = out.reshape(-1, 3)[: int(np.prod(shape))] if padn else out
     return out.reshape(shape + (3,))
