@@ -519,6 +519,9 @@ class Renderer:
         self._rays_cam = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1],
                                    np.ones_like(u)], axis=0).reshape(3, -1)  # (3, H*W), z = 1
         self._focal = 0.5 * (self.K[0, 0] + self.K[1, 1])
+        # float32 copies for the per-frame arithmetic; |R ray| = |ray|, so 1 / |ray| is per pixel fixed
+        self._rays32 = self._rays_cam.astype(np.float32).reshape(3, H, W)
+        self._inv_ray_norm = (1.0 / np.linalg.norm(self._rays_cam, axis=0)).astype(np.float32).reshape(H, W)
         self._build_faces()
 
     def _build_faces(self):
@@ -617,6 +620,19 @@ class Renderer:
         order = np.argsort(zmin, kind="stable")
         return cand[ok][order], rect[order], zmin[order]
 
+    def _world_rays(self, R):
+        """R_world_cam @ [x, y, 1] of every pixel in float32, (3, H, W): 12 passes, no matmul."""
+        x, y = self._rays32[0], self._rays32[1]
+        D = np.empty_like(self._rays32)
+        tmp = np.empty_like(x)
+        R32 = R.astype(np.float32)
+        for i in range(3):
+            np.multiply(x, R32[i, 0], out=D[i])
+            np.multiply(y, R32[i, 1], out=tmp)
+            D[i] += tmp
+            D[i] += R32[i, 2]
+        return D
+
     def render(self, T_world_cam):
         """Image (H, W, 3) float32 in [0, 1] and depth (H, W) float32 metres (0 = no surface)."""
         T = np.asarray(T_world_cam, np.float64)
@@ -624,7 +640,7 @@ class Renderer:
             raise ValueError(f"Renderer.render: 'T_world_cam' must be a finite (4, 4) pose, got shape {T.shape}")
         W, H = self.size
         R, o = T[:3, :3], T[:3, 3]
-        D = (R @ self._rays_cam).astype(np.float32).reshape(3, H, W)  # world-frame rays, camera z = 1
+        D = self._world_rays(R)  # (3, H, W) world-frame rays, camera z = 1
         with np.errstate(divide="ignore", invalid="ignore"):
             Z = np.where(D[2] < 0, np.float32(-o[2]) / D[2], np.float32(np.inf)).astype(np.float32)
         Fid = np.where(np.isfinite(Z), 1, 0).astype(np.int64)  # 0 sky, 1 road, 2 + k: drawn[k]
