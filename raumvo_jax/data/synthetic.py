@@ -738,69 +738,91 @@ class Renderer:
         Fid.reshape(-1)[pix] = len(drawn) + 2 + local
         drawn.extend(faces[winners].tolist())
 
-    def _face_table(self, drawn: np.ndarray, o: np.ndarray) -> np.ndarray:
-        """Per-frame shading attributes (rows, 2 + len(drawn)) float32; column 0 sky, 1 road.
+    def _face_table(self, drawn: np.ndarray, o: np.ndarray):
+        """Per-frame shading attributes of column 0 (sky), 1 (road), 2 + k (``drawn[k]``).
 
-        Rows: base_u, base_v (texture offset of the camera position, reduced modulo the tile in
-        float64 so that float32 pixel arithmetic stays precise far from the origin); cu_x, cu_y
-        (u = cu . hit_xy), cv_y, cv_z; normal n_x, n_y, n_z; 1 / texel; tint r, g, b; material;
+        Returns ``(tab (9, F + 2) float32, axis (F + 2,) intp, mat (F + 2,) intp, shop (F + 2,)
+        intp, tint (F + 2, 3) float32)``. Rows of tab, all in level-0 texels: base_u, base_v
+        (texture offset of the camera position, reduced modulo the tile in float64 so that
+        float32 pixel arithmetic stays precise far from the origin); cu_x, cu_y (u = base_u +
+        cu . hit_xy), cv_y, cv_z; texels per metre / focal length (mip footprint). shop is the
         shop-front material (-1 none).
         """
         F = len(drawn)
-        tab = np.zeros((16, F + 2), np.float64)
-        axis = np.concatenate([[2, 2], self.f_axis[drawn]])
-        mat = np.concatenate([[MATERIAL_INDEX["asphalt"]] * 2, self.f_mat[drawn]])
-        shop = np.concatenate([[-1, -1], self.f_shop[drawn]])
+        axis = np.concatenate([[2, 2], self.f_axis[drawn]]).astype(np.intp)
+        mat = np.concatenate([[MATERIAL_INDEX["asphalt"]] * 2, self.f_mat[drawn]]).astype(np.intp)
+        shop = np.concatenate([[-1, -1], self.f_shop[drawn]]).astype(np.intp)
         off = np.concatenate([np.zeros((2, 2)), self.f_off[drawn]])
-        tint = np.concatenate([np.ones((2, 3), np.float32), self.f_tint[drawn]])
+        tint = np.concatenate([np.ones((2, 3), np.float32), self.f_tint[drawn]]).astype(np.float32)
         tile = self.atlas.tile_m[mat].astype(np.float64)
+        per_m = 512.0 / tile
         u_is_y = axis == 0  # faces x = c span (y, z); y = c span (x, z); z = c span (x, y)
         v_is_y = axis == 2
+        tab = np.empty((7, F + 2), np.float64)
         # vertical faces keep v = height above the road, so windows sit on floors
-        tab[0] = np.mod(np.where(u_is_y, o[1], o[0]) + off[:, 0], tile)
-        tab[1] = np.mod(np.where(v_is_y, o[1] + off[:, 1], o[2]), tile)
-        tab[2] = ~u_is_y
-        tab[3] = u_is_y
-        tab[4] = v_is_y
-        tab[5] = ~v_is_y
-        tab[6 + axis, np.arange(F + 2)] = 1.0
-        tab[9] = 512.0 / tile
-        tab[10:13] = tint.T
-        tab[13] = mat
-        tab[14] = shop
-        return tab.astype(np.float32)
+        tab[0] = np.mod(np.where(u_is_y, o[1], o[0]) + off[:, 0], tile) * per_m
+        tab[1] = np.mod(np.where(v_is_y, o[1] + off[:, 1], o[2]), tile) * per_m
+        tab[2] = ~u_is_y * per_m
+        tab[3] = u_is_y * per_m
+        tab[4] = v_is_y * per_m
+        tab[5] = ~v_is_y * per_m
+        tab[6] = per_m / self._focal
+        return tab.astype(np.float32), axis, mat, shop, tint
 
     def _shade(self, D, Z, Fid, drawn, o):
         """Colour of every pixel: Fid (H, W) local ids (0 sky, 1 road, 2 + k = drawn[k])."""
         H, W = Z.shape
-        g = self._face_table(drawn, o)[:, Fid]  # (16, H, W)
+        tab, axis, mat_tab, shop_tab, tint_tab = self._face_table(drawn, o)
+        Fid = Fid.astype(np.intp, copy=False)
         sky = Fid == 0
         t = np.where(sky, np.float32(0.0), Z)
         P = D * t[None]  # hit points relative to the camera (float32, small)
-        tu = (g[0] + P[0] * g[2] + P[1] * g[3]) * g[9]
-        tv = (g[1] + P[1] * g[4] + P[2] * g[5]) * g[9]
-        # pixel footprint on the surface (m): t / f across the ray, / cos(incidence) along it
-        dn = np.abs(D[0] * g[6] + D[1] * g[7] + D[2] * g[8])
-        norm = np.sqrt(D[0] * D[0] + D[1] * D[1] + D[2] * D[2])
-        cos_inc = np.maximum(dn / norm, np.float32(1e-3))
-        minor = t * np.float32(1.0 / self._focal)
-        level = np.log2(np.maximum(minor * g[9] / np.sqrt(cos_inc), np.float32(1e-6))) + np.float32(self.mip_bias)
-        mat = g[13].astype(np.int64)
+        tu = tab[2].take(Fid)
+        tu *= P[0]
+        tmp = tab[3].take(Fid)
+        tmp *= P[1]
+        tu += tmp
+        tu += tab[0].take(Fid)
+        tv = tab[4].take(Fid)
+        tv *= P[1]
+        np.multiply(tab[5].take(Fid), P[2], out=tmp)
+        tv += tmp
+        tv += tab[1].take(Fid)
+        # pixel footprint on the surface (m): t / f across the ray, / cos(incidence) along it;
+        # cos(incidence) = |D . n| / |D| with n the face's axis, |D| = |ray|
+        HW = H * W
+        ax = axis.take(Fid).reshape(-1)
+        ax *= HW
+        ax += np.arange(HW)
+        cos_inc = np.abs(D.reshape(-1).take(ax)).reshape(H, W)
+        cos_inc *= self._inv_ray_norm
+        np.maximum(cos_inc, np.float32(1e-3), out=cos_inc)
+        level = tab[6].take(Fid)
+        level *= t
+        level /= np.sqrt(cos_inc)
+        np.maximum(level, np.float32(1e-6), out=level)
+        np.log2(level, out=level)
+        level += np.float32(self.mip_bias)
+        mat = mat_tab.take(Fid)
         # ground floor of buildings: the shop-front material below GROUND_FLOOR_M
-        is_shop = (g[14] >= 0) & (P[2] + np.float32(o[2]) < np.float32(GROUND_FLOOR_M))
-        mat = np.where(is_shop, g[14].astype(np.int64), mat)
+        shop = shop_tab.take(Fid)
+        is_shop = (shop >= 0) & (P[2] < np.float32(GROUND_FLOOR_M - o[2]))
+        np.copyto(mat, shop, where=is_shop)
         col = sample_atlas(self.atlas, mat, tu, tv, level)
-        col *= np.moveaxis(g[10:13], 0, -1)
-        road = np.nonzero((Fid == 1).reshape(-1))[0]
+        col *= tint_tab.take(Fid, axis=0)
+        road = np.flatnonzero(Fid == 1)
         if road.size:
             flat = col.reshape(-1, 3)
-            fp = (minor / cos_inc).reshape(-1)[road]
-            flat[road] = self._markings(flat[road], P[0].reshape(-1)[road], P[1].reshape(-1)[road], o, fp)
-        if sky.any():
-            elev = np.clip(D[2] / norm, 0.0, 1.0)
-            k = np.clip(elev / np.float32(0.45), 0.0, 1.0)[..., None]
+            fp = t.reshape(-1).take(road)
+            fp /= cos_inc.reshape(-1).take(road)
+            fp *= np.float32(1.0 / self._focal)
+            flat[road] = self._markings(flat[road], P[0].reshape(-1).take(road), P[1].reshape(-1).take(road), o, fp)
+        sky_pix = np.flatnonzero(sky)
+        if sky_pix.size:
+            elev = D[2].reshape(-1).take(sky_pix) * self._inv_ray_norm.reshape(-1).take(sky_pix)
+            k = np.clip(elev / np.float32(0.45), 0.0, 1.0)[:, None]
             sky_col = np.array([0.86, 0.9, 0.95], np.float32) * (1 - k) + np.array([0.42, 0.6, 0.88], np.float32) * k
-            col = np.where(sky[..., None], sky_col, col)
+            col.reshape(-1, 3)[sky_pix] = sky_col
         return col
 
     def _markings(self, col, px, py, o, fp):
