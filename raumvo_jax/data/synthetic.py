@@ -586,7 +586,8 @@ class Renderer:
         cand = np.nonzero(box_ok[self.f_box])[0]
         facing = self.f_sign[cand] * (o[self.f_axis[cand]] - self.f_plane[cand]) > 0
         cand = cand[facing]
-        P = (self.f_corners[cand] - o[None, None]) @ R  # (F, 4, 3) camera frame (R = R_world_cam)
+        # (F, 4, 3) camera frame (R = R_world_cam); einsum, not matmul: BLAS threads spin on 2 cores
+        P = np.einsum("fci,ij->fcj", self.f_corners[cand] - o[None, None], R)
         z = P[..., 2]
         front = z > near
         anyfront = front.any(axis=1)
@@ -816,7 +817,15 @@ class Renderer:
             fp = t.reshape(-1).take(road)
             fp /= cos_inc.reshape(-1).take(road)
             fp *= np.float32(1.0 / self._focal)
-            flat[road] = self._markings(flat[road], P[0].reshape(-1).take(road), P[1].reshape(-1).take(road), o, fp)
+            paint_w, paint_y = self._markings(P[0].reshape(-1).take(road), P[1].reshape(-1).take(road), o, fp)
+            # only the few painted pixels are blended (most of the road carries no marking)
+            sel = np.flatnonzero((paint_w > 0) | (paint_y > 0))
+            if sel.size:
+                pix = road[sel]
+                c = flat[pix]
+                w, y = paint_w[sel, None], paint_y[sel, None]
+                c = c * (1 - w) + np.array([0.88, 0.88, 0.86], np.float32) * w
+                flat[pix] = c * (1 - y) + np.array([0.86, 0.7, 0.22], np.float32) * y
         sky_pix = np.flatnonzero(sky)
         if sky_pix.size:
             elev = D[2].reshape(-1).take(sky_pix) * self._inv_ray_norm.reshape(-1).take(sky_pix)
@@ -825,8 +834,9 @@ class Renderer:
             col.reshape(-1, 3)[sky_pix] = sky_col
         return col
 
-    def _markings(self, col, px, py, o, fp):
-        """Paint lane markings and crosswalks on road pixels (camera-relative x, y; footprint m)."""
+    def _markings(self, px, py, o, fp):
+        """Coverage (white, yellow) in [0, 1] of lane markings and crosswalks at road pixels
+        (camera-relative x, y and footprint fp in metres, all (N,) float32)."""
         sx = (self.city.streets_x - o[0]).astype(np.float32)
         sy = (self.city.streets_y - o[1]).astype(np.float32)
 
@@ -862,11 +872,7 @@ class Renderer:
             zebra = band(dist_cross, 2.2, 3.0) * (a < 7.0) * band(wrap(lateral, np.float32(1.2)), 0.6, 0.6)
             paint_y = np.where(on_street, np.maximum(paint_y, yellow), paint_y)
             paint_w = np.where(on_street, np.maximum(paint_w, np.clip(white + zebra, 0, 1)), paint_w)
-        white_col = np.array([0.88, 0.88, 0.86], np.float32)
-        yellow_col = np.array([0.86, 0.7, 0.22], np.float32)
-        col = col * (1 - paint_w[:, None]) + white_col * paint_w[:, None]
-        col = col * (1 - paint_y[:, None]) + yellow_col * paint_y[:, None]
-        return col
+        return paint_w, paint_y
 
 
 # --------------------------------------------------------------------------------------
