@@ -905,12 +905,14 @@ def poses_text(poses: np.ndarray) -> str:
     return "".join(" ".join(f"{v:.12e}" for v in T[:3].reshape(-1)) + "\n" for T in poses)
 
 
-# zlib level 1, Huffman-only with the SUB filter: half the time of plain level 1 for 25% more bytes
-_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-if hasattr(cv2, "IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY"):
-    _PNG_FAST += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
-if hasattr(cv2, "IMWRITE_PNG_FILTER_SUB"):
-    _PNG_FAST += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+# Stored (uncompressed deflate) PNG without filtering: 0.7 ms to encode and 0.6 ms to decode a
+# 640x192 frame, against 7 and 4 ms for zlib level 1 Huffman-only + SUB (measured), for 1.8x
+# the bytes (370 KB against 200 KB; the float32 depth file beside it is 490 KB). Decoding is
+# the loader's largest cost, so the dataset is written for reading speed. Any PNG reader
+# (KITTI tools included) reads these files.
+_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 0]
+if hasattr(cv2, "IMWRITE_PNG_FILTER_NONE"):
+    _PNG_FAST += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 
 
 def write_sequence(root: str, index: int, num_frames: int, size, seed: int, atlas: TextureAtlas | None = None,
@@ -942,8 +944,9 @@ def write_sequence(root: str, index: int, num_frames: int, size, seed: int, atla
     png = _PNG_FAST
     for i in range(num_frames):
         image, depth = renderer.render(traj.T_world_cam[i])
-        rgb8 = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        if not cv2.imwrite(os.path.join(tmp, "image_2", f"{i:06d}.png"), rgb8[..., ::-1], png):
+        # image is in [0, 1]: scale, round and saturate to uint8 in one cv2 pass, then to BGR
+        bgr8 = cv2.cvtColor(cv2.convertScaleAbs(image, alpha=255.0), cv2.COLOR_RGB2BGR)
+        if not cv2.imwrite(os.path.join(tmp, "image_2", f"{i:06d}.png"), bgr8, png):
             raise OSError(f"could not write {os.path.join(tmp, 'image_2', f'{i:06d}.png')}")
         np.save(os.path.join(tmp, "depth", f"{i:06d}.npy"), depth)
         if progress is not None:
@@ -965,6 +968,8 @@ _PROGRESS_QUEUE = None
 def _worker_init(queue):
     global _PROGRESS_QUEUE
     _PROGRESS_QUEUE = queue
+    # one process per core: cv2's own thread pool would only oversubscribe the cores
+    cv2.setNumThreads(1)
 
 
 def _worker_write(root, index, num_frames, size, seed, noise_std):
