@@ -48,26 +48,43 @@ def sample_color_jitter(rng: np.random.Generator, brightness=0.2, contrast=0.2, 
     return ColorJitter(b, c, s, h, order)
 
 
+def _clip01(img: np.ndarray) -> None:
+    np.clip(img, 0.0, 1.0, out=img)
+
+
 def _jitter_one(img: np.ndarray, jitter: ColorJitter) -> np.ndarray:
-    """Jitter one (H, W, 3) float32 image in place (cv2 kernels: one pass per operation)."""
+    """Jitter one contiguous (H, W, 3) float32 image in place, one cv2 / numpy pass per operation.
+
+    The clip after a step is skipped where the step cannot leave [0, 1] (a factor <= 1 blends
+    with values inside [0, 1]; the hue rotation keeps V and S); one final clip catches rounding.
+    """
+    eye = np.eye(3, dtype=np.float32)
     for op in jitter.order:
         if op == 0:
             img *= np.float32(jitter.brightness)
+            if jitter.brightness > 1.0:
+                np.minimum(img, np.float32(1.0), out=img)
         elif op == 1:
-            mean = float(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).mean())  # ITU-R 601 weights, as torchvision
-            img *= np.float32(jitter.contrast)
-            img += np.float32((1 - jitter.contrast) * mean)
+            # mean grey (ITU-R 601 weights, as torchvision) from the channel means: grey is linear
+            mean = float(np.dot(cv2.mean(img)[:3], GREY_WEIGHTS.astype(np.float64)))
+            c = float(jitter.contrast)
+            M = np.concatenate([c * eye, np.full((3, 1), (1 - c) * mean, np.float32)], axis=1)
+            cv2.transform(img, M, dst=img)
+            if c > 1.0:
+                _clip01(img)
         elif op == 2:
-            grey = cv2.cvtColor(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
-            cv2.addWeighted(img, float(jitter.saturation), grey, float(1 - jitter.saturation), 0.0, dst=img)
+            s_ = float(jitter.saturation)
+            M = s_ * eye + (1 - s_) * np.broadcast_to(GREY_WEIGHTS, (3, 3))
+            cv2.transform(img, M.astype(np.float32), dst=img)
+            if s_ > 1.0:
+                _clip01(img)
         elif jitter.hue != 0.0:
             hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)  # float input: H in degrees [0, 360)
-            h = hsv[..., 0]
-            h += np.float32(360.0 * jitter.hue)
-            h[h >= 360.0] -= np.float32(360.0)
-            h[h < 0.0] += np.float32(360.0)
+            # cv2's HSV2RGB wraps any H >= 0 (not negative ones): rotate forward only
+            shift = 360.0 * jitter.hue
+            cv2.add(hsv, (shift if shift >= 0 else shift + 360.0, 0.0, 0.0, 0.0), dst=hsv)
             cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB, dst=img)
-        np.clip(img, 0.0, 1.0, out=img)
+    _clip01(img)
     return img
 
 
