@@ -53,7 +53,7 @@ def _clip01(img: np.ndarray) -> None:
 
 
 def _jitter_one(img: np.ndarray, jitter: ColorJitter) -> np.ndarray:
-    """Jitter one contiguous (H, W, 3) float32 image in place, one cv2 / numpy pass per operation.
+    """Jitter one contiguous (H, W, 3) float32 image in place, one cv2 pass per operation.
 
     The clip after a step is skipped where the step cannot leave [0, 1] (a factor <= 1 blends
     with values inside [0, 1]; the hue rotation keeps V and S); one final clip catches rounding.
@@ -61,15 +61,14 @@ def _jitter_one(img: np.ndarray, jitter: ColorJitter) -> np.ndarray:
     eye = np.eye(3, dtype=np.float32)
     for op in jitter.order:
         if op == 0:
-            img *= np.float32(jitter.brightness)
+            cv2.addWeighted(img, float(jitter.brightness), img, 0.0, 0.0, dst=img)
             if jitter.brightness > 1.0:
                 np.minimum(img, np.float32(1.0), out=img)
         elif op == 1:
             # mean grey (ITU-R 601 weights, as torchvision) from the channel means: grey is linear
             mean = float(np.dot(cv2.mean(img)[:3], GREY_WEIGHTS.astype(np.float64)))
             c = float(jitter.contrast)
-            M = np.concatenate([c * eye, np.full((3, 1), (1 - c) * mean, np.float32)], axis=1)
-            cv2.transform(img, M, dst=img)
+            cv2.addWeighted(img, c, img, 0.0, (1 - c) * mean, dst=img)  # c img + (1 - c) mean
             if c > 1.0:
                 _clip01(img)
         elif op == 2:
