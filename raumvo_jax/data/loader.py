@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from raumvo_jax.data.augment import apply_color_jitter, flip_triplet, sample_color_jitter
+from raumvo_jax.data.augment import _jitter_one as jitter_in_place
 from raumvo_jax.data.sampler import TripletSampler
 from raumvo_jax.data.sequence import DataError, Sequence
 from raumvo_jax.geometry import camera
@@ -180,9 +181,16 @@ class TripletLoader:
 
     def load_sample(self, seq_index: int, t: int, rng: np.random.Generator | None = None) -> dict:
         """One triplet centred on frame t of sequence ``seq_index`` as a dict of unbatched arrays."""
+        return self._load(seq_index, t, rng)
+
+    def _load(self, seq_index: int, t: int, rng: np.random.Generator | None = None, images=None, images_aug=None) -> dict:
+        """:meth:`load_sample`, writing the two image stacks into ``images`` / ``images_aug``
+        ((3, H, W, 3) float32, e.g. slots of a batch) when given, so they are not copied again."""
         seq = self.sequences[seq_index]
         W, H = self.image_size
-        frames = np.stack([resize_image(seq.image(i), (W, H)) for i in (t - 1, t, t + 1)])
+        frames = np.empty((3, H, W, 3), np.uint8)
+        for k, i in enumerate((t - 1, t, t + 1)):
+            frames[k] = resize_image(seq.image(i), (W, H))
         K = self._K[seq_index].astype(np.float64)
         N = self.max_matches
         ka = np.zeros((2, N, 2), np.float32)
@@ -210,11 +218,21 @@ class TripletLoader:
                 n = counts[p]
                 ka[p, :n, 0] = (W - 1) - ka[p, :n, 0]
                 kb[p, :n, 0] = (W - 1) - kb[p, :n, 0]
-        images = np.multiply(frames, np.float32(1.0 / 255.0), dtype=np.float32)  # one pass, contiguous
+        if images is None:
+            images = np.empty((3, H, W, 3), np.float32)
+        np.multiply(frames, np.float32(1.0 / 255.0), out=images)  # one pass (flip included)
         if rng is not None and self.augment:
-            images_aug = apply_color_jitter(images, sample_color_jitter(rng))
-        else:
+            jitter = sample_color_jitter(rng)
+            if images_aug is None:
+                images_aug = apply_color_jitter(images, jitter)
+            else:
+                np.copyto(images_aug, images)
+                for k in range(3):
+                    jitter_in_place(images_aug[k], jitter)
+        elif images_aug is None:
             images_aug = images
+        else:
+            np.copyto(images_aug, images)
         return {"images": images, "images_aug": images_aug, "K": K.astype(np.float32), "keypoints_a": ka,
                 "keypoints_b": kb, "match_weights": w, "T_gt": T.astype(np.float32), "has_gt": np.bool_(has_gt),
                 "index": np.array([seq_index, t], np.int32)}
@@ -230,14 +248,16 @@ class TripletLoader:
 
     def _fill(self, arrays: dict, slot: int, seq_index: int, t: int, epoch: int, position: int) -> None:
         try:
-            sample = self.load_sample(seq_index, t, self._sample_rng(epoch, position))
+            sample = self._load(seq_index, t, self._sample_rng(epoch, position), arrays["images"][slot],
+                                arrays["images_aug"][slot])
         except DataError as exc:
             raise DataError(str(exc)) from None
         except Exception as exc:  # anything else: one line naming the sample, no worker traceback
             seq = self.sequences[seq_index]
             raise DataError(f"loader: sequence {seq.name} frame {t}: {type(exc).__name__}: {exc}") from None
         for k, v in sample.items():
-            arrays[k][slot] = v
+            if k not in ("images", "images_aug"):  # written in place
+                arrays[k][slot] = v
 
     def _schedule(self, epoch_limit: int):
         """Queue the next batch of epoch ``epoch_limit``, or return None when it is used up."""
