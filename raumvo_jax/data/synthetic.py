@@ -519,6 +519,9 @@ class Renderer:
         self._rays_cam = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1],
                                    np.ones_like(u)], axis=0).reshape(3, -1)  # (3, H*W), z = 1
         self._focal = 0.5 * (self.K[0, 0] + self.K[1, 1])
+        # float32 copies for the per-frame arithmetic; |R ray| = |ray|, so 1 / |ray| is per pixel fixed
+        self._rays32 = self._rays_cam.astype(np.float32).reshape(3, H, W)
+        self._inv_ray_norm = (1.0 / np.linalg.norm(self._rays_cam, axis=0)).astype(np.float32).reshape(H, W)
         self._build_faces()
 
     def _build_faces(self):
@@ -583,7 +586,8 @@ class Renderer:
         cand = np.nonzero(box_ok[self.f_box])[0]
         facing = self.f_sign[cand] * (o[self.f_axis[cand]] - self.f_plane[cand]) > 0
         cand = cand[facing]
-        P = (self.f_corners[cand] - o[None, None]) @ R  # (F, 4, 3) camera frame (R = R_world_cam)
+        # (F, 4, 3) camera frame (R = R_world_cam); einsum, not matmul: BLAS threads spin on 2 cores
+        P = np.einsum("fci,ij->fcj", self.f_corners[cand] - o[None, None], R)
         z = P[..., 2]
         front = z > near
         anyfront = front.any(axis=1)
@@ -617,6 +621,19 @@ class Renderer:
         order = np.argsort(zmin, kind="stable")
         return cand[ok][order], rect[order], zmin[order]
 
+    def _world_rays(self, R):
+        """R_world_cam @ [x, y, 1] of every pixel in float32, (3, H, W): 12 passes, no matmul."""
+        x, y = self._rays32[0], self._rays32[1]
+        D = np.empty_like(self._rays32)
+        tmp = np.empty_like(x)
+        R32 = R.astype(np.float32)
+        for i in range(3):
+            np.multiply(x, R32[i, 0], out=D[i])
+            np.multiply(y, R32[i, 1], out=tmp)
+            D[i] += tmp
+            D[i] += R32[i, 2]
+        return D
+
     def render(self, T_world_cam):
         """Image (H, W, 3) float32 in [0, 1] and depth (H, W) float32 metres (0 = no surface)."""
         T = np.asarray(T_world_cam, np.float64)
@@ -624,7 +641,7 @@ class Renderer:
             raise ValueError(f"Renderer.render: 'T_world_cam' must be a finite (4, 4) pose, got shape {T.shape}")
         W, H = self.size
         R, o = T[:3, :3], T[:3, 3]
-        D = (R @ self._rays_cam).astype(np.float32).reshape(3, H, W)  # world-frame rays, camera z = 1
+        D = self._world_rays(R)  # (3, H, W) world-frame rays, camera z = 1
         with np.errstate(divide="ignore", invalid="ignore"):
             Z = np.where(D[2] < 0, np.float32(-o[2]) / D[2], np.float32(np.inf)).astype(np.float32)
         Fid = np.where(np.isfinite(Z), 1, 0).astype(np.int64)  # 0 sky, 1 road, 2 + k: drawn[k]
@@ -722,73 +739,104 @@ class Renderer:
         Fid.reshape(-1)[pix] = len(drawn) + 2 + local
         drawn.extend(faces[winners].tolist())
 
-    def _face_table(self, drawn: np.ndarray, o: np.ndarray) -> np.ndarray:
-        """Per-frame shading attributes (rows, 2 + len(drawn)) float32; column 0 sky, 1 road.
+    def _face_table(self, drawn: np.ndarray, o: np.ndarray):
+        """Per-frame shading attributes of column 0 (sky), 1 (road), 2 + k (``drawn[k]``).
 
-        Rows: base_u, base_v (texture offset of the camera position, reduced modulo the tile in
-        float64 so that float32 pixel arithmetic stays precise far from the origin); cu_x, cu_y
-        (u = cu . hit_xy), cv_y, cv_z; normal n_x, n_y, n_z; 1 / texel; tint r, g, b; material;
+        Returns ``(tab (9, F + 2) float32, axis (F + 2,) intp, mat (F + 2,) intp, shop (F + 2,)
+        intp, tint (F + 2, 3) float32)``. Rows of tab, all in level-0 texels: base_u, base_v
+        (texture offset of the camera position, reduced modulo the tile in float64 so that
+        float32 pixel arithmetic stays precise far from the origin); cu_x, cu_y (u = base_u +
+        cu . hit_xy), cv_y, cv_z; texels per metre / focal length (mip footprint). shop is the
         shop-front material (-1 none).
         """
         F = len(drawn)
-        tab = np.zeros((16, F + 2), np.float64)
-        axis = np.concatenate([[2, 2], self.f_axis[drawn]])
-        mat = np.concatenate([[MATERIAL_INDEX["asphalt"]] * 2, self.f_mat[drawn]])
-        shop = np.concatenate([[-1, -1], self.f_shop[drawn]])
+        axis = np.concatenate([[2, 2], self.f_axis[drawn]]).astype(np.intp)
+        mat = np.concatenate([[MATERIAL_INDEX["asphalt"]] * 2, self.f_mat[drawn]]).astype(np.intp)
+        shop = np.concatenate([[-1, -1], self.f_shop[drawn]]).astype(np.intp)
         off = np.concatenate([np.zeros((2, 2)), self.f_off[drawn]])
-        tint = np.concatenate([np.ones((2, 3), np.float32), self.f_tint[drawn]])
+        tint = np.concatenate([np.ones((2, 3), np.float32), self.f_tint[drawn]]).astype(np.float32)
         tile = self.atlas.tile_m[mat].astype(np.float64)
+        per_m = 512.0 / tile
         u_is_y = axis == 0  # faces x = c span (y, z); y = c span (x, z); z = c span (x, y)
         v_is_y = axis == 2
+        tab = np.empty((7, F + 2), np.float64)
         # vertical faces keep v = height above the road, so windows sit on floors
-        tab[0] = np.mod(np.where(u_is_y, o[1], o[0]) + off[:, 0], tile)
-        tab[1] = np.mod(np.where(v_is_y, o[1] + off[:, 1], o[2]), tile)
-        tab[2] = ~u_is_y
-        tab[3] = u_is_y
-        tab[4] = v_is_y
-        tab[5] = ~v_is_y
-        tab[6 + axis, np.arange(F + 2)] = 1.0
-        tab[9] = 512.0 / tile
-        tab[10:13] = tint.T
-        tab[13] = mat
-        tab[14] = shop
-        return tab.astype(np.float32)
+        tab[0] = np.mod(np.where(u_is_y, o[1], o[0]) + off[:, 0], tile) * per_m
+        tab[1] = np.mod(np.where(v_is_y, o[1] + off[:, 1], o[2]), tile) * per_m
+        tab[2] = ~u_is_y * per_m
+        tab[3] = u_is_y * per_m
+        tab[4] = v_is_y * per_m
+        tab[5] = ~v_is_y * per_m
+        tab[6] = per_m / self._focal
+        return tab.astype(np.float32), axis, mat, shop, tint
 
     def _shade(self, D, Z, Fid, drawn, o):
         """Colour of every pixel: Fid (H, W) local ids (0 sky, 1 road, 2 + k = drawn[k])."""
         H, W = Z.shape
-        g = self._face_table(drawn, o)[:, Fid]  # (16, H, W)
+        tab, axis, mat_tab, shop_tab, tint_tab = self._face_table(drawn, o)
+        Fid = Fid.astype(np.intp, copy=False)
         sky = Fid == 0
         t = np.where(sky, np.float32(0.0), Z)
         P = D * t[None]  # hit points relative to the camera (float32, small)
-        tu = (g[0] + P[0] * g[2] + P[1] * g[3]) * g[9]
-        tv = (g[1] + P[1] * g[4] + P[2] * g[5]) * g[9]
-        # pixel footprint on the surface (m): t / f across the ray, / cos(incidence) along it
-        dn = np.abs(D[0] * g[6] + D[1] * g[7] + D[2] * g[8])
-        norm = np.sqrt(D[0] * D[0] + D[1] * D[1] + D[2] * D[2])
-        cos_inc = np.maximum(dn / norm, np.float32(1e-3))
-        minor = t * np.float32(1.0 / self._focal)
-        level = np.log2(np.maximum(minor * g[9] / np.sqrt(cos_inc), np.float32(1e-6))) + np.float32(self.mip_bias)
-        mat = g[13].astype(np.int64)
+        tu = tab[2].take(Fid)
+        tu *= P[0]
+        tmp = tab[3].take(Fid)
+        tmp *= P[1]
+        tu += tmp
+        tu += tab[0].take(Fid)
+        tv = tab[4].take(Fid)
+        tv *= P[1]
+        np.multiply(tab[5].take(Fid), P[2], out=tmp)
+        tv += tmp
+        tv += tab[1].take(Fid)
+        # pixel footprint on the surface (m): t / f across the ray, / cos(incidence) along it;
+        # cos(incidence) = |D . n| / |D| with n the face's axis, |D| = |ray|
+        HW = H * W
+        ax = axis.take(Fid).reshape(-1)
+        ax *= HW
+        ax += np.arange(HW)
+        cos_inc = np.abs(D.reshape(-1).take(ax)).reshape(H, W)
+        cos_inc *= self._inv_ray_norm
+        np.maximum(cos_inc, np.float32(1e-3), out=cos_inc)
+        level = tab[6].take(Fid)
+        level *= t
+        level /= np.sqrt(cos_inc)
+        np.maximum(level, np.float32(1e-6), out=level)
+        np.log2(level, out=level)
+        level += np.float32(self.mip_bias)
+        mat = mat_tab.take(Fid)
         # ground floor of buildings: the shop-front material below GROUND_FLOOR_M
-        is_shop = (g[14] >= 0) & (P[2] + np.float32(o[2]) < np.float32(GROUND_FLOOR_M))
-        mat = np.where(is_shop, g[14].astype(np.int64), mat)
+        shop = shop_tab.take(Fid)
+        is_shop = (shop >= 0) & (P[2] < np.float32(GROUND_FLOOR_M - o[2]))
+        np.copyto(mat, shop, where=is_shop)
         col = sample_atlas(self.atlas, mat, tu, tv, level)
-        col *= np.moveaxis(g[10:13], 0, -1)
-        road = np.nonzero((Fid == 1).reshape(-1))[0]
+        col *= tint_tab.take(Fid, axis=0)
+        road = np.flatnonzero(Fid == 1)
         if road.size:
             flat = col.reshape(-1, 3)
-            fp = (minor / cos_inc).reshape(-1)[road]
-            flat[road] = self._markings(flat[road], P[0].reshape(-1)[road], P[1].reshape(-1)[road], o, fp)
-        if sky.any():
-            elev = np.clip(D[2] / norm, 0.0, 1.0)
-            k = np.clip(elev / np.float32(0.45), 0.0, 1.0)[..., None]
+            fp = t.reshape(-1).take(road)
+            fp /= cos_inc.reshape(-1).take(road)
+            fp *= np.float32(1.0 / self._focal)
+            paint_w, paint_y = self._markings(P[0].reshape(-1).take(road), P[1].reshape(-1).take(road), o, fp)
+            # only the few painted pixels are blended (most of the road carries no marking)
+            sel = np.flatnonzero((paint_w > 0) | (paint_y > 0))
+            if sel.size:
+                pix = road[sel]
+                c = flat[pix]
+                w, y = paint_w[sel, None], paint_y[sel, None]
+                c = c * (1 - w) + np.array([0.88, 0.88, 0.86], np.float32) * w
+                flat[pix] = c * (1 - y) + np.array([0.86, 0.7, 0.22], np.float32) * y
+        sky_pix = np.flatnonzero(sky)
+        if sky_pix.size:
+            elev = D[2].reshape(-1).take(sky_pix) * self._inv_ray_norm.reshape(-1).take(sky_pix)
+            k = np.clip(elev / np.float32(0.45), 0.0, 1.0)[:, None]
             sky_col = np.array([0.86, 0.9, 0.95], np.float32) * (1 - k) + np.array([0.42, 0.6, 0.88], np.float32) * k
-            col = np.where(sky[..., None], sky_col, col)
+            col.reshape(-1, 3)[sky_pix] = sky_col
         return col
 
-    def _markings(self, col, px, py, o, fp):
-        """Paint lane markings and crosswalks on road pixels (camera-relative x, y; footprint m)."""
+    def _markings(self, px, py, o, fp):
+        """Coverage (white, yellow) in [0, 1] of lane markings and crosswalks at road pixels
+        (camera-relative x, y and footprint fp in metres, all (N,) float32)."""
         sx = (self.city.streets_x - o[0]).astype(np.float32)
         sy = (self.city.streets_y - o[1]).astype(np.float32)
 
@@ -824,11 +872,7 @@ class Renderer:
             zebra = band(dist_cross, 2.2, 3.0) * (a < 7.0) * band(wrap(lateral, np.float32(1.2)), 0.6, 0.6)
             paint_y = np.where(on_street, np.maximum(paint_y, yellow), paint_y)
             paint_w = np.where(on_street, np.maximum(paint_w, np.clip(white + zebra, 0, 1)), paint_w)
-        white_col = np.array([0.88, 0.88, 0.86], np.float32)
-        yellow_col = np.array([0.86, 0.7, 0.22], np.float32)
-        col = col * (1 - paint_w[:, None]) + white_col * paint_w[:, None]
-        col = col * (1 - paint_y[:, None]) + yellow_col * paint_y[:, None]
-        return col
+        return paint_w, paint_y
 
 
 # --------------------------------------------------------------------------------------
@@ -861,12 +905,14 @@ def poses_text(poses: np.ndarray) -> str:
     return "".join(" ".join(f"{v:.12e}" for v in T[:3].reshape(-1)) + "\n" for T in poses)
 
 
-# zlib level 1, Huffman-only with the SUB filter: half the time of plain level 1 for 25% more bytes
-_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-if hasattr(cv2, "IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY"):
-    _PNG_FAST += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
-if hasattr(cv2, "IMWRITE_PNG_FILTER_SUB"):
-    _PNG_FAST += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+# Stored (uncompressed deflate) PNG without filtering: 0.7 ms to encode and 0.6 ms to decode a
+# 640x192 frame, against 7 and 4 ms for zlib level 1 Huffman-only + SUB (measured), for 1.8x
+# the bytes (370 KB against 200 KB; the float32 depth file beside it is 490 KB). Decoding is
+# the loader's largest cost, so the dataset is written for reading speed. Any PNG reader
+# (KITTI tools included) reads these files.
+_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 0]
+if hasattr(cv2, "IMWRITE_PNG_FILTER_NONE"):
+    _PNG_FAST += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 
 
 def write_sequence(root: str, index: int, num_frames: int, size, seed: int, atlas: TextureAtlas | None = None,
@@ -898,8 +944,9 @@ def write_sequence(root: str, index: int, num_frames: int, size, seed: int, atla
     png = _PNG_FAST
     for i in range(num_frames):
         image, depth = renderer.render(traj.T_world_cam[i])
-        rgb8 = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        if not cv2.imwrite(os.path.join(tmp, "image_2", f"{i:06d}.png"), rgb8[..., ::-1], png):
+        # image is in [0, 1]: scale, round and saturate to uint8 in one cv2 pass, then to BGR
+        bgr8 = cv2.cvtColor(cv2.convertScaleAbs(image, alpha=255.0), cv2.COLOR_RGB2BGR)
+        if not cv2.imwrite(os.path.join(tmp, "image_2", f"{i:06d}.png"), bgr8, png):
             raise OSError(f"could not write {os.path.join(tmp, 'image_2', f'{i:06d}.png')}")
         np.save(os.path.join(tmp, "depth", f"{i:06d}.npy"), depth)
         if progress is not None:
@@ -921,6 +968,8 @@ _PROGRESS_QUEUE = None
 def _worker_init(queue):
     global _PROGRESS_QUEUE
     _PROGRESS_QUEUE = queue
+    # one process per core: cv2's own thread pool would only oversubscribe the cores
+    cv2.setNumThreads(1)
 
 
 def _worker_write(root, index, num_frames, size, seed, noise_std):
