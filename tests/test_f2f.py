@@ -1,8 +1,10 @@
 """F2F solver: closed-form cost, convergence, bad input, gradients, adjoints, robust kernel.
 
 Compiles are the cost here (optimistix's LM takes seconds to compile), so all
-float64 tests share one shape (B = 8 pairs, N = 40 matches) and a handful of
-jitted functions built once per module.
+float64 tests share one shape (B = 8 pairs, N = 40 matches) and five compiled
+programs: the implicit-adjoint jit(vmap(value_and_grad)) (most tests), its
+batched-grad twin, the 3-step unrolled one, the float32 "stop" one and the
+robust forward solve (also used for the eager warning).
 """
 
 from __future__ import annotations
@@ -34,6 +36,10 @@ def _solver(robust=None, adjoint="implicit", max_steps=TIGHT["max_steps"]):
     # solve_f2f jits itself per configuration: equal arguments share one compile.
     kw = dict(TIGHT, max_steps=max_steps)
     return functools.partial(f2f.solve_f2f, adjoint=adjoint, robust=robust, **kw)
+
+
+def _robust_solve():
+    return _solver(robust=f2f.Robust("cauchy", iterations=5), adjoint="stop")
 
 
 def _loss(result):
@@ -222,10 +228,12 @@ def _bad_batch(scenes):
 
 def test_bad_input_gives_flags_and_finite_outputs(scenes):
     fa, fb, R0, w = _bad_batch(scenes)
+    # The eager warning for a concrete non-rotation start (pair 5). The robust
+    # solver's configuration (same shapes) is compiled once for this and the robust test.
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        f2f.solve_f2f(jnp.asarray(fa[5:6]), jnp.asarray(fb[5:6]), jnp.asarray(R0[5:6]), **TIGHT)
-    assert any("re-orthonormalised" in str(c.message) for c in caught)
+        _robust_solve()(jnp.asarray(fa), jnp.asarray(fb), jnp.asarray(R0), jnp.asarray(w))
+    assert any("re-orthonormalised" in str(c.message) and "holds 1 matrices" in str(c.message) for c in caught)
     res, _, grads = _run(fa, fb, R0, w)
     for name, value in res._asdict().items():
         assert np.all(np.isfinite(np.asarray(value, np.float64))), name
@@ -351,7 +359,7 @@ def _central_unrolled(make, h):
 def test_robust_kernel_keeps_clean_solutions_and_reduces_outlier_error(scenes):
     fa, fb = (jnp.asarray(x) for x in _bearings(scenes))
     R0 = jnp.asarray(np.broadcast_to(np.eye(3), (B, 3, 3)))
-    robust_solve = _solver(robust=f2f.Robust("cauchy", iterations=5), adjoint="stop")
+    robust_solve = _robust_solve()
     plain, _, _ = _run(fa, fb, R0)
     robust = robust_solve(fa, fb, R0)
     assert np.all(np.asarray(robust.rotation_valid))

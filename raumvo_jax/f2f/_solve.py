@@ -43,6 +43,7 @@ import warnings
 from typing import NamedTuple
 
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -73,6 +74,7 @@ _KERNEL_CONSTANT = {"huber": 1.345, "cauchy": 2.3849}
 _MAD_TO_SIGMA = 1.4826
 # Initial LM damping relative to the mean diagonal of J^T J (see _lm_solve).
 LAMBDA_0 = 1e-4
+_CHECKPOINTED = False
 
 
 class F2FResult(NamedTuple):
@@ -333,6 +335,21 @@ class _TrustRegion(optx.ClassicalTrustRegion):
         return eqx.tree_at(lambda st: st.step_size, state, state.step_size.astype(y.dtype))
 
 
+class _UnrolledAdjoint(optx.AbstractAdjoint):
+    """Reverse mode through the LM iterates, as a bounded loop (nested scans).
+
+    The same derivative as ``optx.RecursiveCheckpointAdjoint`` (both
+    differentiate the iterates), but equinox's ``kind="bounded"`` loop lowers
+    to ``lax.scan`` with the steps past termination skipped, whose reverse mode
+    XLA compiles several times faster than the online-checkpointed loop. The
+    solve's state is a few dozen scalars, so storing every step costs nothing.
+    """
+
+    def apply(self, primal_fn, rewrite_fn, inputs, tags):
+        del rewrite_fn, tags
+        return primal_fn(inputs + (functools.partial(eqxi.while_loop, kind="bounded"),))
+
+
 def _levenberg_marquardt(rtol, atol):
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     return eqx.tree_at(lambda sv: sv.search, solver, _TrustRegion())
@@ -366,7 +383,7 @@ def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol):
     L = L * scale
     solver = _levenberg_marquardt(rtol, atol)
     if adjoint == "unrolled":
-        adj = optx.RecursiveCheckpointAdjoint()
+        adj = optx.RecursiveCheckpointAdjoint() if _CHECKPOINTED else _UnrolledAdjoint()
     else:
         adj = optx.ImplicitAdjoint(linear_solver=lx.AutoLinearSolver(well_posed=False))
     sol = optx.least_squares(
