@@ -122,13 +122,17 @@ def test_compact_cost_equals_eigenvalue_cost_and_gauss_newton_matrix():
         Ry, ty = _solve._chart(y, jnp.asarray(R), t0, basis)
         return jnp.sqrt(jnp.asarray(w)) * (jnp.cross(jnp.asarray(fa), jnp.asarray(fb) @ Ry.T) @ ty)
 
-    Jc = jax.jacfwd(_solve._residuals)(y, args)
-    Jn = jax.jacfwd(per_match)(y)
+    # One jit for all of it: eager jacfwd dispatches (and compiles) every primitive separately.
+    @jax.jit
+    def quantities(y):
+        return (jax.jacfwd(_solve._residuals)(y, args), jax.jacfwd(per_match)(y), _solve._residuals(y, args),
+                per_match(y), _solve._chart(y, jnp.asarray(R), t0, basis)[1])
+
+    Jc, Jn, r_c, r_n, t_y = quantities(y)
     np.testing.assert_allclose(np.asarray(Jc.T @ Jc), np.asarray(Jn.T @ Jn), rtol=1e-6, atol=1e-9)
-    r_c = _solve._residuals(y, args)
-    np.testing.assert_allclose(float(r_c @ r_c), float(per_match(y) @ per_match(y)) + 2e-9, rtol=1e-9)
+    np.testing.assert_allclose(float(r_c @ r_c), float(r_n @ r_n) + 2e-9, rtol=1e-9)
     # The chart stays on the sphere.
-    np.testing.assert_allclose(float(jnp.linalg.norm(_solve._chart(y, jnp.asarray(R), t0, basis)[1])), 1.0, rtol=1e-14)
+    np.testing.assert_allclose(float(np.linalg.norm(np.asarray(t_y))), 1.0, rtol=1e-14)
 
 
 # ---------------------------------------------------------------------------
