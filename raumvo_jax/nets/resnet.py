@@ -1,0 +1,101 @@
+"""ResNet18 encoder (torchvision layout) in Flax Linen, NHWC.
+
+Padding is explicit and symmetric (((1, 1), (1, 1)) for 3x3 convs and the
+max-pool, ((3, 3), (3, 3)) for the 7x7 stem) so that torchvision weights give
+the same features (``'SAME'`` pads (0, 1) on even sizes with stride 2).
+BatchNorm follows torchvision: eps 1e-5, momentum 0.1 (Flax momentum 0.9).
+
+``ResNet18Encoder(num_input_channels)(x, train) -> [f0, ..., f4]`` returns
+Monodepth2's five feature maps: after the stem ReLU (64 ch, 1/2), after each
+of the four stages (64 ch 1/4, 128 ch 1/8, 256 ch 1/16, 512 ch 1/32).
+Parameter names follow torchvision's (``conv1``, ``bn1``, ``layer1_0`` ...)
+so that :mod:`raumvo_jax.nets.convert` is a rename plus transposes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+__all__ = ["ResNet18Encoder", "BasicBlock", "ENCODER_CHANNELS", "normalize_input"]
+
+ENCODER_CHANNELS = (64, 64, 128, 256, 512)
+
+# Monodepth2's fixed normalisation of [0, 1] images.
+_MEAN = 0.45
+_STD = 0.225
+
+
+def normalize_input(images):
+    """``(x - 0.45) / 0.225`` for images in [0, 1] (any shape)."""
+    return (images - _MEAN) / _STD
+
+
+def _batch_norm(train: bool, name: str, dtype: Any):
+    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, dtype=dtype, name=name)
+
+
+class BasicBlock(nn.Module):
+    """torchvision's BasicBlock: two 3x3 convs with BN, identity or 1x1 projection shortcut."""
+
+    features: int
+    strides: int = 1
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        conv = lambda f, k, s, p, name: nn.Conv(  # noqa: E731
+            f, (k, k), strides=(s, s), padding=p, use_bias=False, dtype=self.dtype, name=name
+        )
+        residual = x
+        y = conv(self.features, 3, self.strides, ((1, 1), (1, 1)), "conv1")(x)
+        y = nn.relu(_batch_norm(train, "bn1", self.dtype)(y))
+        y = conv(self.features, 3, 1, ((1, 1), (1, 1)), "conv2")(y)
+        y = _batch_norm(train, "bn2", self.dtype)(y)
+        if self.strides != 1 or x.shape[-1] != self.features:
+            residual = conv(self.features, 1, self.strides, ((0, 0), (0, 0)), "downsample_conv")(x)
+            residual = _batch_norm(train, "downsample_bn", self.dtype)(residual)
+        return nn.relu(y + residual)
+
+
+class ResNet18Encoder(nn.Module):
+    """ResNet18 feature pyramid of images in [0, 1].
+
+    Input (B, H, W, C) float32 with C = ``num_input_channels`` (3, or 6 for two
+    stacked frames); H and W multiples of 32. Output: list of five arrays
+    (B, H/2^(k+1), W/2^(k+1), ENCODER_CHANNELS[k]) for k = 0..4 (stage 1 at 1/4).
+    ``dtype`` is the computation dtype (parameters stay float32).
+    ``stage_sizes`` and ``width_divisor`` (channels // divisor) make the small
+    networks the tests compile quickly; the defaults are ResNet18.
+    """
+
+    num_input_channels: int = 3
+    stage_sizes: Sequence[int] = (2, 2, 2, 2)
+    width_divisor: int = 1
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, images, train: bool):
+        if images.ndim != 4 or images.shape[-1] != self.num_input_channels:
+            raise ValueError(
+                f"ResNet18Encoder: argument 'images' must have shape (B, H, W, {self.num_input_channels}), "
+                f"got {tuple(images.shape)}"
+            )
+        if images.shape[1] % 32 or images.shape[2] % 32:
+            raise ValueError(f"ResNet18Encoder: image height and width must be multiples of 32, got {images.shape[1:3]}")
+        x = normalize_input(images).astype(self.dtype)
+        widths = [c // self.width_divisor for c in ENCODER_CHANNELS]
+        x = nn.Conv(widths[0], (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False, dtype=self.dtype,
+                    name="conv1")(x)
+        x = nn.relu(_batch_norm(train, "bn1", self.dtype)(x))
+        features = [x]
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        for stage, (width, blocks) in enumerate(zip(widths[1:], self.stage_sizes)):
+            for block in range(blocks):
+                strides = 2 if stage > 0 and block == 0 else 1
+                x = BasicBlock(width, strides, dtype=self.dtype, name=f"layer{stage + 1}_{block}")(x, train)
+            features.append(x)
+        return features

@@ -1,0 +1,205 @@
+"""The jitted training step: ``train_step(state, batch) -> (state, metrics)``.
+
+:func:`make_train_step(config, phase)` builds the step for phase 1
+(Simple-Mono-VO: photometric + smoothness) or phase 2 (RAUM-VO: also depth
+consistency and the F2F rotation loss). The batch is the dict of
+docs/INTERFACES.md ("Training batches"). One step:
+
+1. depth network on the augmented centre frame (phase 2: on all three frames,
+   the sources' depths feed the consistency loss), BatchNorm in train mode;
+2. pose network on the augmented pairs (t-1, t) and (t, t+1) in one call;
+3. phase 2: F2F on the matches of both pairs, started from the network's
+   rotation; ``f2f.adjoint`` = ``stop`` uses its rotation as a fixed target,
+   ``implicit`` / ``unrolled`` differentiate through the solve;
+4. losses on the un-augmented images (:func:`raumvo_jax.losses.triplet_losses`);
+5. Adam update, unless the loss or any gradient is non-finite: then
+   parameters, batch statistics and optimiser state stay as they were and
+   ``num_skipped`` grows by one (``metrics["skipped"]`` is 1).
+
+Data parallel: call :func:`shard_batch` / :func:`replicate` (a ``jax.sharding``
+mesh over the local devices, batch split on axis 0) and the same jitted step
+runs on all devices with BatchNorm statistics over the global batch.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from raumvo_jax.geometry import so3
+from raumvo_jax.losses import total_loss, triplet_losses
+from raumvo_jax.nets import disparity_to_depth
+from raumvo_jax.train.state import TrainState, make_models
+
+__all__ = ["make_train_step", "phase_weights", "make_mesh", "shard_batch", "replicate", "BATCH_KEYS",
+           "F2F_ADJOINTS"]
+
+BATCH_KEYS = ("images", "images_aug", "K", "keypoints_a", "keypoints_b", "match_weights")
+F2F_ADJOINTS = ("stop", "implicit", "unrolled")
+
+
+def phase_weights(loss_config: dict, phase: int) -> dict:
+    """Loss weights of a phase: phase 1 photometric + smoothness, phase 2 all four."""
+    if phase not in (1, 2):
+        raise ValueError(f"phase must be 1 or 2, got {phase!r}")
+    weights = {"photometric": 1.0, "smoothness": float(loss_config["smoothness"])}
+    if phase == 2:
+        weights["consistency"] = float(loss_config["consistency"])
+        weights["rotation"] = float(loss_config["rotation"])
+    return weights
+
+
+def _f2f_rotation(batch, omega_network, f2f_config):
+    """F2F on both pairs of every triplet: (log_rotation (B, 2, 3), success (B, 2))."""
+    from raumvo_jax.f2f import bearings_from_matches, solve_f2f
+
+    adjoint = f2f_config["adjoint"]
+    b, pairs, n, _ = batch["keypoints_a"].shape
+    K = jnp.repeat(batch["K"], pairs, axis=0)
+    bearings_a = bearings_from_matches(batch["keypoints_a"].reshape(b * pairs, n, 2), K)
+    bearings_b = bearings_from_matches(batch["keypoints_b"].reshape(b * pairs, n, 2), K)
+    weights = batch["match_weights"].reshape(b * pairs, n)
+    omega_init = omega_network.reshape(b * pairs, 3)
+    if adjoint == "stop":
+        omega_init = jax.lax.stop_gradient(omega_init)
+    R_init = so3.exp(omega_init)
+    solver_adjoint = "implicit" if adjoint == "stop" else adjoint
+    result = solve_f2f(bearings_a, bearings_b, R_init, weights, adjoint=solver_adjoint,
+                       max_steps=int(f2f_config["max_steps"]))
+    enough = jnp.sum(weights > 0, axis=-1) >= int(f2f_config["min_matches"])
+    success = result.success & enough & jnp.all(jnp.isfinite(result.log_rotation), axis=-1)
+    log_rotation = result.log_rotation
+    if adjoint == "stop":
+        log_rotation = jax.lax.stop_gradient(log_rotation)
+    return log_rotation.reshape(b, pairs, 3), success.reshape(b, pairs)
+
+
+def _check_batch(batch):
+    missing = [k for k in BATCH_KEYS if k not in batch]
+    if missing:
+        raise ValueError(f"train_step: batch lacks {missing} (see docs/INTERFACES.md, Training batches)")
+    images = batch["images"]
+    if images.ndim != 5 or images.shape[1] != 3 or images.shape[-1] != 3:
+        raise ValueError(f"train_step: batch 'images' must have shape (B, 3, H, W, 3), got {tuple(images.shape)}")
+    if batch["images_aug"].shape != images.shape:
+        raise ValueError(f"train_step: 'images_aug' {tuple(batch['images_aug'].shape)} must match 'images' "
+                         f"{tuple(images.shape)}")
+
+
+def make_loss_fn(config: dict, phase: int):
+    """``loss_fn(params, batch_stats, batch, rng) -> (total, (terms, new_batch_stats))``, differentiable in params."""
+    depth_net, pose_net = make_models(config["model"])
+    loss_config = config["loss"]
+    weights = phase_weights(loss_config, phase)
+    min_depth = float(config["model"]["min_depth"])
+    max_depth = float(config["model"]["max_depth"])
+    f2f_config = config["f2f"]
+    if f2f_config["adjoint"] not in F2F_ADJOINTS:
+        raise ValueError(f"config f2f.adjoint must be one of {F2F_ADJOINTS}, got {f2f_config['adjoint']!r}")
+    use_consistency = phase == 2 and weights["consistency"] != 0
+    use_rotation = phase == 2 and weights["rotation"] != 0
+
+    def loss_fn(params, batch_stats, batch, rng):
+        images = batch["images"]
+        aug = batch["images_aug"]
+        b, _, h, w, c = images.shape
+        depth_input = aug.reshape(b * 3, h, w, c) if use_consistency else aug[:, 1]
+        disparity, depth_updates = depth_net.apply(
+            {"params": params["depth"], "batch_stats": batch_stats["depth"]}, depth_input, train=True,
+            mutable=["batch_stats"])
+        depth = disparity_to_depth(disparity, min_depth, max_depth)
+        if use_consistency:
+            disparity = disparity.reshape(b, 3, h, w, 1)
+            depth = depth.reshape(b, 3, h, w, 1)
+            target_disparity, target_depth = disparity[:, 1], depth[:, 1]
+            source_depths = jnp.stack([depth[:, 0], depth[:, 2]], axis=1)
+        else:
+            target_disparity, target_depth, source_depths = disparity, depth, None
+        # Both pairs in one call: (t-1, t) then (t, t+1), BatchNorm over 2B pairs.
+        pose_a = jnp.concatenate([aug[:, 0], aug[:, 1]], axis=0)
+        pose_b = jnp.concatenate([aug[:, 1], aug[:, 2]], axis=0)
+        pose_out, pose_updates = pose_net.apply(
+            {"params": params["pose"], "batch_stats": batch_stats["pose"]}, pose_a, pose_b, train=True,
+            mutable=["batch_stats"])
+        pose_vectors = jnp.stack([pose_out[:b], pose_out[b:]], axis=1)  # (B, 2, 6)
+        omega_f2f = success = None
+        if use_rotation:
+            omega_f2f, success = _f2f_rotation(batch, pose_vectors[..., 3:], f2f_config)
+        terms = triplet_losses(images, target_disparity, target_depth, pose_vectors, batch["K"],
+                               source_depths=source_depths, omega_f2f=omega_f2f, f2f_success=success,
+                               stop_f2f=f2f_config["adjoint"] == "stop", ssim_weight=float(loss_config["ssim_weight"]),
+                               automask=bool(loss_config["automask"]), rng=rng)
+        if success is not None:
+            terms["f2f_success"] = jnp.mean(success.astype(jnp.float32))
+        total = total_loss(terms, weights)
+        new_stats = {"depth": depth_updates["batch_stats"], "pose": pose_updates["batch_stats"]}
+        terms["pose_translation_norm"] = jnp.mean(jnp.linalg.norm(pose_vectors[..., :3], axis=-1))
+        terms["pose_rotation_deg"] = jnp.rad2deg(jnp.mean(jnp.linalg.norm(pose_vectors[..., 3:], axis=-1)))
+        terms["mean_depth"] = jnp.mean(target_depth)
+        return total, (terms, new_stats)
+
+    return loss_fn
+
+
+def make_train_step(config: dict, phase: int, *, jit: bool = True):
+    """The step of a phase: ``train_step(state, batch) -> (state, metrics)`` (jitted, state donated).
+
+    metrics: float32 scalars ``loss``, each loss term, ``grad_norm``,
+    ``skipped`` (1.0 when the update was skipped), ``learning_rate``.
+    """
+    loss_fn = make_loss_fn(config, phase)
+
+    def train_step(state: TrainState, batch):
+        _check_batch(batch)
+        rng, step_rng = jax.random.split(jax.random.wrap_key_data(state.rng))
+        grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+        (loss, (terms, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, step_rng)
+        grad_norm = optax.global_norm(grads)
+        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+        # Zero the gradients before the update so that NaN cannot reach Adam's moments, then select.
+        safe_grads = jax.tree_util.tree_map(lambda g: jnp.where(finite, g, jnp.zeros_like(g)), grads)
+        updates, new_opt_state = state.tx.update(safe_grads, state.opt_state, state.params)
+        new_params = optax.apply_updates(state.params, updates)
+        keep = lambda new, old: jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731
+        new_state = state.replace(
+            step=state.step + 1,
+            params=keep(new_params, state.params),
+            batch_stats=keep(new_stats, state.batch_stats),
+            opt_state=keep(new_opt_state, state.opt_state),
+            rng=jax.random.key_data(rng),
+            num_skipped=state.num_skipped + jnp.where(finite, 0, 1).astype(state.num_skipped.dtype),
+        )
+        metrics = {k: jnp.asarray(v, jnp.float32) for k, v in terms.items()}
+        metrics.update(loss=jnp.asarray(loss, jnp.float32), grad_norm=jnp.asarray(grad_norm, jnp.float32),
+                       skipped=jnp.where(finite, 0.0, 1.0).astype(jnp.float32),
+                       learning_rate=jnp.asarray(state.opt_state.hyperparams["learning_rate"], jnp.float32))
+        return new_state, metrics
+
+    return jax.jit(train_step, donate_argnums=0) if jit else train_step
+
+
+def make_mesh(devices=None) -> Mesh:
+    """A 1-D ``("data",)`` mesh over the given (default: all local) devices."""
+    devices = np.asarray(jax.local_devices() if devices is None else devices)
+    return Mesh(devices, ("data",))
+
+
+def shard_batch(batch: dict, mesh: Mesh) -> dict:
+    """Put a host batch on the mesh, split along axis 0 (B must divide by the device count)."""
+    n = mesh.devices.size
+    out = {}
+    for key, value in batch.items():
+        value = np.asarray(value)
+        if value.shape[0] % n:
+            raise ValueError(f"batch size {value.shape[0]} does not divide over {n} devices")
+        spec = PartitionSpec("data", *([None] * (value.ndim - 1)))
+        out[key] = jax.device_put(value, NamedSharding(mesh, spec))
+    return out
+
+
+def replicate(tree, mesh: Mesh):
+    """Copy a pytree (a train state) to every device of the mesh."""
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
