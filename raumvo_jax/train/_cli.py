@@ -1,0 +1,39 @@
+"""``raumvo train``: train (or resume) a run from a config file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="config file defining get_config() (experiments/configs/*.py)")
+    parser.add_argument("--data", required=True, help="KITTI-layout data root (matches read from ROOT/matches/)")
+    parser.add_argument("--workdir", required=True, help="run folder: config.json, metrics, checkpoints (resumed)")
+    parser.add_argument("--overwrite", action="store_true", help="replace a run made with another config")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(overrides=[])
+    parser.epilog = "Config overrides: --config.KEY=VALUE (e.g. --config.train.batch_size=8), any number."
+    # argparse cannot declare '--config.*' options: collect them from the unknown arguments.
+    parse_known = parser.parse_known_args
+
+    def parse_args(args=None, namespace=None):
+        ns, rest = parse_known(args, namespace)
+        bad = [a for a in rest if not a.startswith("--config.")]
+        if bad:
+            parser.error(f"unrecognized arguments: {' '.join(bad)}")
+        ns.overrides = rest
+        return ns
+
+    parser.parse_args = parse_args
+
+
+def run(args) -> int:
+    from raumvo_jax.train.config import apply_overrides, load_config
+    from raumvo_jax.train.loop import plot_run, train
+
+    config = apply_overrides(load_config(args.config), args.overrides)
+    summary = train(config, args.data, args.workdir, overwrite=args.overwrite, progress=not args.no_progress)
+    summary["plots"] = plot_run(args.workdir)
+    print(json.dumps(summary))
+    return 0

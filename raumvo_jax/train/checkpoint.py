@@ -1,0 +1,102 @@
+"""Run folders and orbax checkpoints (the trained-checkpoint format).
+
+A run folder ``RUN/`` holds::
+
+    config.json                 the resolved config (refuse to reuse RUN with another one)
+    metrics_steps.jsonl         one JSON object per logged step
+    metrics_epochs.jsonl        one JSON object per epoch (losses, lr, evaluation)
+    checkpoints/latest/<step>/  the newest state (resume point)
+    checkpoints/simple_mono_vo/<step>/  best phase-1 state by training-sequence t_err
+    checkpoints/raumvo/<step>/  best phase-2 state by training-sequence t_err (F2F-corrected)
+
+Each checkpoint is an orbax composite of ``state`` (a pytree: ``step``,
+``params`` and ``batch_stats`` as ``{"depth": ..., "pose": ...}``,
+``opt_state``, ``rng``, ``num_skipped``) and ``meta`` (JSON: ``epoch`` (the
+number of finished epochs), ``phase``, ``loader`` (sampler state),
+``plateau`` (learning-rate schedule state), ``phase_switch``, ``best``
+(best t_err per kind), ``metrics`` (the evaluation it was chosen by)).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+
+import jax
+import orbax.checkpoint as ocp
+
+from raumvo_jax.train.state import TrainState
+
+__all__ = ["CHECKPOINT_KINDS", "state_to_tree", "tree_to_state", "save_checkpoint", "restore_checkpoint",
+           "latest_step", "write_json_atomic", "read_run_config"]
+
+CHECKPOINT_KINDS = ("latest", "simple_mono_vo", "raumvo")
+
+
+def state_to_tree(state: TrainState) -> dict:
+    return {"step": state.step, "params": state.params, "batch_stats": state.batch_stats,
+            "opt_state": state.opt_state, "rng": state.rng, "num_skipped": state.num_skipped}
+
+
+def tree_to_state(tree: dict, template: TrainState) -> TrainState:
+    return template.replace(**tree)
+
+
+def _manager(run_dir, kind: str) -> ocp.CheckpointManager:
+    if kind not in CHECKPOINT_KINDS:
+        raise ValueError(f"checkpoint kind must be one of {CHECKPOINT_KINDS}, got {kind!r}")
+    path = pathlib.Path(run_dir).absolute() / "checkpoints" / kind
+    options = ocp.CheckpointManagerOptions(max_to_keep=1, create=True, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(path, options=options, item_names=("state", "meta"))
+
+
+def save_checkpoint(run_dir, kind: str, state: TrainState, meta: dict) -> None:
+    """Write ``state`` and ``meta`` as checkpoint ``kind`` at ``state.step`` (orbax writes atomically)."""
+    step = int(jax.device_get(state.step))
+    with _manager(run_dir, kind) as manager:
+        manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state_to_tree(state)),
+                                                   meta=ocp.args.JsonSave(meta)), force=True)
+        manager.wait_until_finished()
+
+
+def latest_step(run_dir, kind: str):
+    """Step of the stored checkpoint ``kind``, or None."""
+    path = pathlib.Path(run_dir) / "checkpoints" / kind
+    if not path.is_dir():
+        return None
+    with _manager(run_dir, kind) as manager:
+        return manager.latest_step()
+
+
+def restore_checkpoint(run_dir, kind: str, template: TrainState):
+    """``(state, meta)`` of checkpoint ``kind``; ``template`` gives the tree structure, shapes and ``tx``.
+
+    The template may be abstract (``jax.eval_shape`` of :func:`create_train_state`).
+    """
+    step = latest_step(run_dir, kind)
+    if step is None:
+        raise FileNotFoundError(f"{os.fspath(run_dir)}: no '{kind}' checkpoint in checkpoints/{kind}")
+    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state_to_tree(template))
+    with _manager(run_dir, kind) as manager:
+        restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
+                                                                 meta=ocp.args.JsonRestore()))
+    return tree_to_state(restored["state"], template), dict(restored["meta"])
+
+
+def write_json_atomic(path, obj) -> None:
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=True)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def read_run_config(run_dir) -> dict:
+    """The resolved config saved in ``RUN/config.json``."""
+    path = pathlib.Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{os.fspath(run_dir)}: no config.json (not a raumvo training run folder)")
+    with open(path) as f:
+        return json.load(f)

@@ -1,0 +1,93 @@
+"""Trained networks for inference: ``load_model(run_dir, which="raumvo") -> Model``.
+
+``Model.predict_pose(images_a, images_b) -> (B, 6)`` ``[t, omega]`` of
+``T_a_b`` (a earlier than b); ``Model.predict_depth(images) -> (B, H, W, 1)``
+metres. Inputs: float32 NHWC in [0, 1] at ``Model.image_size`` (W, H). Both
+are jitted, BatchNorm in inference mode. ``which``: ``"raumvo"`` (best
+phase-2 checkpoint; at inference F2F replaces its rotations),
+``"simple_mono_vo"`` (best phase-1 checkpoint) or ``"latest"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from raumvo_jax.nets import disparity_to_depth
+from raumvo_jax.train.checkpoint import CHECKPOINT_KINDS, latest_step, read_run_config, restore_checkpoint
+from raumvo_jax.train.state import create_train_state, make_models
+
+__all__ = ["Model", "load_model", "model_from_state"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """Networks and variables of one checkpoint (see the module docstring)."""
+
+    config: dict
+    image_size: tuple
+    variables: dict          # {"depth": {"params", "batch_stats"}, "pose": {...}}
+    which: str = "latest"
+    meta: dict = dataclasses.field(default_factory=dict)
+    _pose_fn: Any = None
+    _depth_fn: Any = None
+
+    def _check(self, name, images):
+        w, h = self.image_size
+        shape = tuple(np.shape(images))
+        if len(shape) != 4 or shape[1:] != (h, w, 3):
+            raise ValueError(f"Model: argument '{name}' must have shape (B, {h}, {w}, 3), got {shape}")
+
+    def predict_pose(self, images_a, images_b):
+        """(B, H, W, 3) x 2 -> (B, 6) float32 ``[t, omega]`` of ``T_a_b``."""
+        self._check("images_a", images_a)
+        self._check("images_b", images_b)
+        return self._pose_fn(self.variables["pose"], jnp.asarray(images_a, jnp.float32),
+                             jnp.asarray(images_b, jnp.float32))
+
+    def predict_depth(self, images):
+        """(B, H, W, 3) -> (B, H, W, 1) float32 depth in metres."""
+        self._check("images", images)
+        return self._depth_fn(self.variables["depth"], jnp.asarray(images, jnp.float32))
+
+
+def model_from_state(config: dict, params: dict, batch_stats: dict, which: str = "latest", meta=None) -> Model:
+    """A :class:`Model` from a config and the two networks' variables."""
+    depth_net, pose_net = make_models(config["model"])
+    min_depth = float(config["model"]["min_depth"])
+    max_depth = float(config["model"]["max_depth"])
+
+    @jax.jit
+    def pose_fn(variables, a, b):
+        return pose_net.apply(variables, a, b, train=False)
+
+    @jax.jit
+    def depth_fn(variables, images):
+        return disparity_to_depth(depth_net.apply(variables, images, train=False), min_depth, max_depth)
+
+    variables = {k: {"params": params[k], "batch_stats": batch_stats[k]} for k in ("depth", "pose")}
+    return Model(config=config, image_size=tuple(int(v) for v in config["data"]["image_size"]), variables=variables,
+                 which=which, meta=dict(meta or {}), _pose_fn=pose_fn, _depth_fn=depth_fn)
+
+
+def load_model(checkpoint_dir, which: str = "raumvo") -> Model:
+    """Load checkpoint ``which`` of a training run folder (``raumvo train --workdir RUN``)."""
+    if which not in CHECKPOINT_KINDS:
+        raise ValueError(f"load_model: 'which' must be one of {CHECKPOINT_KINDS}, got {which!r}")
+    run_dir = pathlib.Path(checkpoint_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"load_model: checkpoint folder not found: {os.fspath(run_dir)}")
+    config = read_run_config(run_dir)
+    if latest_step(run_dir, which) is None:
+        have = [k for k in CHECKPOINT_KINDS if latest_step(run_dir, k) is not None]
+        raise FileNotFoundError(f"{os.fspath(run_dir)}: no '{which}' checkpoint (has: {', '.join(have) or 'none'})")
+    template = jax.eval_shape(lambda: create_train_state(jax.random.key(0), {**config, "model": {
+        **config["model"], "pretrained": None}}))
+    state, meta = restore_checkpoint(run_dir, which, template)
+    return model_from_state(config, state.params, state.batch_stats, which=which, meta=meta)
