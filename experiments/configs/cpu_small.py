@@ -13,5 +13,5 @@ def get_config() -> dict:
     config["train"].update(batch_size=4, samples_per_epoch=200, max_epochs=24, phase2_mode="epoch", phase2_epoch=12,
                            log_every=10)
     config["optim"].update(learning_rate=2e-4, plateau_patience=4)
-    config["eval"].update(stride=1, max_frames=200, batch_size=16)
+    config["eval"].update(stride=1, max_frames=None, batch_size=16)  # whole sequences: t_err needs 100 m segments
     return config

@@ -107,10 +107,21 @@ def _f2f_rotations(omega_net, keypoints_a, keypoints_b, weights, K, f2f_config):
     return jnp.where(ok[:, None], result.log_rotation, omega_net), ok
 
 
+_F2F_CACHE: dict = {}
+
+
+def _f2f_function(f2f_config):
+    key = json.dumps(f2f_config, sort_keys=True)
+    if key not in _F2F_CACHE:
+        _F2F_CACHE[key] = jax.jit(lambda *a: _f2f_rotations(*a, f2f_config))
+    return _F2F_CACHE[key]
+
+
 def evaluate_odometry(model, eval_frames: _EvalFrames, config: dict, caches=None, use_f2f: bool = False) -> dict:
     """Chain the pose network's motions over each evaluation sequence; KITTI metrics against ground truth.
 
-    With ``use_f2f`` (and match caches) F2F's rotation replaces the network's where F2F succeeds.
+    With ``use_f2f`` and ``caches`` (``{sequence name: MatchCache}``) F2F's rotation replaces the
+    network's where F2F succeeds.
     Returns ``{"sequences": {name: metrics}, "t_err": mean, "r_err": mean, "f2f_success": fraction}``.
     """
     from raumvo_jax.data import prepare_matches
@@ -120,16 +131,14 @@ def evaluate_odometry(model, eval_frames: _EvalFrames, config: dict, caches=None
     batch = int(config["eval"]["batch_size"])
     width, height = model.image_size
     per_sequence, successes = {}, []
-    f2f_fn = jax.jit(lambda *a: _f2f_rotations(*a, config["f2f"])) if use_f2f else None
-    for seq_index, seq in enumerate(eval_frames.sequences):
+    f2f_fn = _f2f_function(config["f2f"]) if use_f2f else None
+    for seq in eval_frames.sequences:
         if seq.poses is None:
             continue
         frames = eval_frames.frames[seq.name]
         n = len(frames)
         K = np.asarray(camera.resize_intrinsics(seq.K, seq.image_size, (width, height)), np.float32)
-        cache = None
-        if use_f2f and caches is not None:
-            cache = {c.name if hasattr(c, "name") else k: c for k, c in enumerate(caches)}.get(seq_index)
+        cache = caches.get(seq.name) if (use_f2f and caches is not None) else None
         vectors = []
         for start in range(0, n - 1, batch):
             stop = min(start + batch, n - 1)
@@ -318,7 +327,8 @@ def train(config: dict, data_root, workdir, *, overwrite: bool = False, stop_aft
                 host = jax.device_get(state)
                 model = model_from_state(config, host.params, host.batch_stats)
                 use_f2f = phase == 2 and caches is not None
-                evaluation = evaluate_odometry(model, eval_frames, config, caches, use_f2f=use_f2f)
+                by_name = None if caches is None else {s.name: c for s, c in zip(sequences, caches)}
+                evaluation = evaluate_odometry(model, eval_frames, config, by_name, use_f2f=use_f2f)
                 if use_f2f:
                     record["eval_network"] = evaluate_odometry(model, eval_frames, config)
                 record["eval"] = evaluation

@@ -11,6 +11,7 @@ phase-2 checkpoint; at inference F2F replaces its rotations),
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import pathlib
 from typing import Any
@@ -57,8 +58,17 @@ class Model:
         return self._depth_fn(self.variables["depth"], jnp.asarray(images, jnp.float32))
 
 
-def model_from_state(config: dict, params: dict, batch_stats: dict, which: str = "latest", meta=None) -> Model:
-    """A :class:`Model` from a config and the two networks' variables."""
+_FN_CACHE: dict = {}
+
+
+def _predict_functions(config: dict):
+    key = json.dumps([config["model"], config["data"]["image_size"]], sort_keys=True)
+    if key not in _FN_CACHE:
+        _FN_CACHE[key] = _make_predict_functions(config)
+    return _FN_CACHE[key]
+
+
+def _make_predict_functions(config: dict):
     depth_net, pose_net = make_models(config["model"])
     min_depth = float(config["model"]["min_depth"])
     max_depth = float(config["model"]["max_depth"])
@@ -71,6 +81,12 @@ def model_from_state(config: dict, params: dict, batch_stats: dict, which: str =
     def depth_fn(variables, images):
         return disparity_to_depth(depth_net.apply(variables, images, train=False), min_depth, max_depth)
 
+    return pose_fn, depth_fn
+
+
+def model_from_state(config: dict, params: dict, batch_stats: dict, which: str = "latest", meta=None) -> Model:
+    """A :class:`Model` from a config and the two networks' variables (jitted functions shared per config)."""
+    pose_fn, depth_fn = _predict_functions(config)
     variables = {k: {"params": params[k], "batch_stats": batch_stats[k]} for k in ("depth", "pose")}
     return Model(config=config, image_size=tuple(int(v) for v in config["data"]["image_size"]), variables=variables,
                  which=which, meta=dict(meta or {}), _pose_fn=pose_fn, _depth_fn=depth_fn)

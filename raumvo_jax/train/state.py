@@ -14,6 +14,7 @@ from typing import Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from raumvo_jax.nets import DepthNet, PoseNet
@@ -49,11 +50,19 @@ def make_models(model_config: dict):
             PoseNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor))
 
 
+_OPTIMIZERS: dict = {}
+
+
 def make_optimizer(optim_config: dict) -> optax.GradientTransformation:
-    """Adam with the learning rate as an injected (checkpointed, settable) hyperparameter."""
-    return optax.inject_hyperparams(optax.adam)(
-        learning_rate=float(optim_config["learning_rate"]), b1=float(optim_config["b1"]), b2=float(optim_config["b2"])
-    )
+    """Adam with the learning rate as an injected (checkpointed, settable) hyperparameter.
+
+    One object per setting: ``tx`` is a static field of :class:`TrainState`, so a new object
+    would make ``jit`` compile the step again for every new state.
+    """
+    key = (float(optim_config["learning_rate"]), float(optim_config["b1"]), float(optim_config["b2"]))
+    if key not in _OPTIMIZERS:
+        _OPTIMIZERS[key] = optax.inject_hyperparams(optax.adam)(learning_rate=key[0], b1=key[1], b2=key[2])
+    return _OPTIMIZERS[key]
 
 
 def create_train_state(rng, config: dict) -> TrainState:
@@ -65,11 +74,13 @@ def create_train_state(rng, config: dict) -> TrainState:
     """
     width, height = config["data"]["image_size"]
     depth_net, pose_net = make_models(config["model"])
-    rng, depth_rng, pose_rng = jax.random.split(rng, 3)
-    dummy = jnp.zeros((1, height, width, 3), jnp.float32)
-    # Jitted: an eager Flax init dispatches (and compiles) every op one by one.
-    depth_vars = jax.jit(lambda r, x: depth_net.init(r, x, train=False))(depth_rng, dummy)
-    pose_vars = jax.jit(lambda r, x: pose_net.init(r, x, x, train=False))(pose_rng, dummy)
+    if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
+        rng = jax.random.key_data(rng)
+    rng = jnp.asarray(rng, jnp.uint32)
+    dummy = jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32)
+    key = jax.random.key(0)
+    depth_vars = host_init(jax.eval_shape(lambda x: depth_net.init(key, x, train=False), dummy), rng, 1)
+    pose_vars = host_init(jax.eval_shape(lambda x: pose_net.init(key, x, x, train=False), dummy), rng, 2)
     params = {"depth": depth_vars["params"], "pose": pose_vars["params"]}
     batch_stats = {"depth": depth_vars["batch_stats"], "pose": pose_vars["batch_stats"]}
     pretrained = config["model"].get("pretrained")
@@ -87,10 +98,44 @@ def create_train_state(rng, config: dict) -> TrainState:
         params=params,
         batch_stats=batch_stats,
         opt_state=tx.init(params),
-        rng=jax.random.key_data(rng) if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng,
+        rng=rng,
         num_skipped=jnp.zeros((), jnp.int32),
         tx=tx,
     )
+
+
+def host_init(abstract_variables, rng, stream: int):
+    """Initial values for the shapes of ``abstract_variables``, drawn with numpy on the host.
+
+    Flax's initialisers under ``jit`` cost minutes of XLA compilation on a CPU (one threefry
+    per parameter) and seconds per op eagerly; drawing the same distributions with numpy is
+    instant: convolution kernels lecun-normal (Flax's default: truncated normal, variance
+    1 / fan_in), biases 0, BatchNorm scale 1 / bias 0, running mean 0 / variance 1.
+    Deterministic in (rng key data, stream).
+    """
+    seed = [int(v) for v in np.asarray(jax.device_get(rng)).ravel()] + [int(stream)]
+    generator = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed)))
+
+    def init(path, leaf):
+        name = getattr(path[-1], "key", str(path[-1]))
+        shape, dtype = leaf.shape, leaf.dtype
+        if name == "kernel":
+            fan_in = int(np.prod(shape[:-1]))
+            # truncated to 2 std, rescaled so the variance is 1 / fan_in (jax's variance_scaling)
+            std = np.sqrt(1.0 / fan_in) / 0.87962566103423978
+            values = generator.standard_normal(shape)
+            bad = np.abs(values) > 2
+            while bad.any():
+                values[bad] = generator.standard_normal(int(bad.sum()))
+                bad = np.abs(values) > 2
+            return jnp.asarray(values * std, dtype)
+        if name in ("scale", "var"):
+            return jnp.ones(shape, dtype)
+        if name in ("bias", "mean"):
+            return jnp.zeros(shape, dtype)
+        raise ValueError(f"host_init: no initialiser for parameter {jax.tree_util.keystr(path)}")
+
+    return jax.tree_util.tree_map_with_path(init, abstract_variables)
 
 
 def learning_rate(state: TrainState) -> float:

@@ -23,6 +23,8 @@ runs on all devices with BatchNorm statistics over the global batch.
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -144,12 +146,28 @@ def make_loss_fn(config: dict, phase: int):
     return loss_fn
 
 
+_STEP_CACHE: dict = {}
+
+
 def make_train_step(config: dict, phase: int, *, jit: bool = True):
     """The step of a phase: ``train_step(state, batch) -> (state, metrics)`` (jitted, state donated).
 
     metrics: float32 scalars ``loss``, each loss term, ``grad_norm``,
     ``skipped`` (1.0 when the update was skipped), ``learning_rate``.
+    Jitted steps are cached by the parts of the config they use: a resumed
+    run (or another test) in the same process reuses the compiled step.
     """
+    loss_config = config["loss"]
+    relevant = {"model": config["model"], "weights": phase_weights(loss_config, phase),
+                "ssim_weight": loss_config["ssim_weight"], "automask": loss_config["automask"],
+                "f2f": config["f2f"] if phase == 2 and float(loss_config["rotation"]) != 0 else None}
+    key = (json.dumps(relevant, sort_keys=True), phase, jit)
+    if key not in _STEP_CACHE:
+        _STEP_CACHE[key] = _make_train_step(config, phase, jit)
+    return _STEP_CACHE[key]
+
+
+def _make_train_step(config: dict, phase: int, jit: bool):
     loss_fn = make_loss_fn(config, phase)
 
     def train_step(state: TrainState, batch):
@@ -157,7 +175,7 @@ def make_train_step(config: dict, phase: int, *, jit: bool = True):
         rng, step_rng = jax.random.split(jax.random.wrap_key_data(state.rng))
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
         (loss, (terms, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, step_rng)
-        grad_norm = optax.global_norm(grads)
+        grad_norm = optax.tree.norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
         # Zero the gradients before the update so that NaN cannot reach Adam's moments, then select.
         safe_grads = jax.tree_util.tree_map(lambda g: jnp.where(finite, g, jnp.zeros_like(g)), grads)

@@ -1,0 +1,183 @@
+"""The training loop on a tiny synthetic world: resume, checkpoints, load_model, bad input, devices.
+
+One tiny run folder per test module (smoke config, tiny networks, 64x32 images); the compiled
+steps are shared between the runs of this process (the step cache of raumvo_jax.train.step).
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from raumvo_jax.train import load_model
+from raumvo_jax.train.checkpoint import restore_checkpoint
+from raumvo_jax.train.config import apply_overrides, load_config
+from raumvo_jax.train.loop import TrainingError, train
+from raumvo_jax.train.state import create_train_state
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "experiments" / "configs"
+
+# phase 2 from epoch 1 with the depth consistency; the rotation loss needs F2F (tested elsewhere)
+OVERRIDES = ["train.max_epochs=2", "train.samples_per_epoch=6", "train.phase2_epoch=1", "loss.rotation=0.0",
+             "eval.max_frames=6", "data.augment=True", "data.flip=True"]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from raumvo_jax.data import synthesize
+
+    root = tmp_path_factory.mktemp("world")
+    synthesize(os.fspath(root), sequences=[0], num_frames=8, size=(64, 32), seed=3, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def config():
+    return apply_overrides(load_config(CONFIGS / "smoke.py"), OVERRIDES)
+
+
+@pytest.fixture(scope="module")
+def full_run(world, config, tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("full")
+    summary = train(config, world, workdir, progress=False)
+    return workdir, summary
+
+
+def _state(workdir, config, kind="latest"):
+    template = create_train_state(jax.random.key(0), config)
+    return restore_checkpoint(workdir, kind, template)
+
+
+def test_a_run_writes_config_metrics_and_checkpoints(full_run, config):
+    workdir, summary = full_run
+    assert summary["epoch"] == 2 and summary["step"] == 6 and summary["phase"] == 2 and summary["num_skipped"] == 0
+    assert json.loads((workdir / "config.json").read_text()) == config
+    epochs = [json.loads(x) for x in (workdir / "metrics_epochs.jsonl").read_text().splitlines()]
+    assert [e["epoch"] for e in epochs] == [0, 1] and [e["phase"] for e in epochs] == [1, 2]
+    assert epochs[0].get("phase_switch") and "train_consistency" in epochs[1]
+    assert epochs[0]["eval"]["ate"] is not None
+    steps = [json.loads(x) for x in (workdir / "metrics_steps.jsonl").read_text().splitlines()]
+    assert [s["step"] for s in steps] == list(range(1, 7))
+    for kind in ("latest", "simple_mono_vo", "raumvo"):
+        assert (workdir / "checkpoints" / kind).is_dir()
+
+
+def test_resumed_run_ends_with_the_same_state(full_run, world, config, tmp_path):
+    workdir, _ = full_run
+    # stopped mid-epoch 0, then at the start of epoch 1 (after the phase switch), then to the end
+    assert train(config, world, tmp_path, progress=False, stop_after_steps=2)["step"] == 2
+    assert train(config, world, tmp_path, progress=False, stop_after_steps=1)["step"] == 3
+    summary = train(config, world, tmp_path, progress=False)
+    assert summary["step"] == 6 and summary["epoch"] == 2
+    full, full_meta = _state(workdir, config)
+    resumed, resumed_meta = _state(tmp_path, config)
+    for name in ("params", "batch_stats", "opt_state", "rng", "step", "num_skipped"):
+        a = jax.tree_util.tree_leaves(getattr(full, name))
+        b = jax.tree_util.tree_leaves(getattr(resumed, name))
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
+    for key in ("epoch", "phase", "plateau", "phase_switch", "loader", "best"):
+        assert full_meta[key] == resumed_meta[key], key
+    full_log = (workdir / "metrics_steps.jsonl").read_text().splitlines()
+    resumed_log = (tmp_path / "metrics_steps.jsonl").read_text().splitlines()
+    assert [json.loads(x)["loss"] for x in full_log] == [json.loads(x)["loss"] for x in resumed_log]
+
+
+def test_load_model_predicts_with_the_checkpoint(full_run, config):
+    workdir, _ = full_run
+    model = load_model(workdir, "raumvo")
+    assert model.image_size == (64, 32) and model.config == config
+    state, _ = _state(workdir, config, "raumvo")
+    rs = np.random.RandomState(0)
+    a, b = rs.rand(2, 2, 32, 64, 3).astype(np.float32)
+    pose = np.asarray(model.predict_pose(a, b))
+    from raumvo_jax.train.state import make_models
+
+    depth_net, pose_net = make_models(config["model"])
+    expected = pose_net.apply({"params": state.params["pose"], "batch_stats": state.batch_stats["pose"]}, a, b,
+                              train=False)
+    np.testing.assert_allclose(pose, np.asarray(expected), rtol=1e-5, atol=1e-7)
+    depth = np.asarray(model.predict_depth(a))
+    assert depth.shape == (2, 32, 64, 1) and depth.min() >= 0.1 - 1e-6 and depth.max() <= 100.0 + 1e-3
+    with pytest.raises(ValueError, match="images_a"):
+        model.predict_pose(a[:, :16], b)
+    with pytest.raises(ValueError, match="which"):
+        load_model(workdir, "best")
+    assert load_model(workdir, "simple_mono_vo").which == "simple_mono_vo"
+
+
+def test_bad_inputs_are_refused_before_training(full_run, world, config, tmp_path):
+    workdir, _ = full_run
+    other = apply_overrides(config, ["optim.learning_rate=1e-3"])
+    with pytest.raises(TrainingError, match="another config.*optim.learning_rate"):
+        train(other, world, workdir, progress=False)
+    empty = tmp_path / "empty"
+    (empty / "sequences").mkdir(parents=True)
+    with pytest.raises(TrainingError, match="no training sequences"):
+        train(config, empty, tmp_path / "run", progress=False)
+    with_rotation = apply_overrides(config, ["loss.rotation=1.0"])
+    with pytest.raises(TrainingError, match="raumvo match"):
+        train(with_rotation, world, tmp_path / "run2", progress=False)
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        load_model(tmp_path)
+
+
+def test_cli_refuses_unknown_config_keys(world, tmp_path):
+    result = subprocess.run([sys.executable, "-m", "raumvo_jax.cli", "train", "--config",
+                             os.fspath(CONFIGS / "smoke.py"), "--data", os.fspath(world), "--workdir",
+                             os.fspath(tmp_path), "--config.train.batchsize=4"],
+                            capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert result.returncode == 2
+    assert "unknown config key 'train.batchsize'; did you mean train.batch_size" in result.stderr
+    assert not (tmp_path / "config.json").exists()
+
+
+_TWO_DEVICES = textwrap.dedent('''
+    import json, sys
+    import jax, numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_train_step import random_batch
+    from raumvo_jax.train.config import load_config
+    from raumvo_jax.train.state import create_train_state
+    from raumvo_jax.train.step import make_mesh, make_train_step, replicate, shard_batch
+    assert jax.local_device_count() == 2, jax.devices()
+    config = load_config({config!r})
+    batch = random_batch(config, batch_size=4, seed=1)
+    out = {{}}
+    for n in (1, 2):
+        mesh = make_mesh(jax.local_devices()[:n])
+        step = make_train_step(config, 1)
+        state = replicate(create_train_state(jax.random.key(0), config), mesh)
+        sharded = shard_batch(batch, mesh)
+        assert len(sharded["images"].sharding.device_set) == n
+        state, metrics = step(state, sharded)
+        leaves = [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(jax.device_get(state.params))]
+        stats = [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(jax.device_get(state.batch_stats))]
+        out[n] = (float(metrics["loss"]), leaves, stats)
+    loss_diff = abs(out[1][0] - out[2][0])
+    param_diff = max(float(np.max(np.abs(a - b))) for a, b in zip(out[1][1], out[2][1]))
+    stats_diff = max(float(np.max(np.abs(a - b))) for a, b in zip(out[1][2], out[2][2]))
+    print(json.dumps({{"loss": out[1][0], "loss_diff": loss_diff, "param_diff": param_diff,
+                      "stats_diff": stats_diff}}))
+''')
+
+
+def test_two_devices_give_the_same_step_as_one():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    script = _TWO_DEVICES.format(tests=os.fspath(REPO / "tests"), config=os.fspath(CONFIGS / "smoke.py"))
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=REPO, env=env,
+                            timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    out = json.loads(result.stdout.strip().splitlines()[-1])
+    # float32 reductions split over two devices: equal to rounding
+    assert out["loss_diff"] <= 1e-6 * abs(out["loss"])
+    assert out["param_diff"] <= 1e-7  # Adam's first step moves parameters by about lr = 1e-4
+    assert out["stats_diff"] <= 1e-5
