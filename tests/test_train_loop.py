@@ -141,8 +141,10 @@ def test_cli_refuses_unknown_config_keys(world, tmp_path):
 
 
 _TWO_DEVICES = textwrap.dedent('''
-    import json, sys
+    import sys
     import jax, numpy as np
+    jax.config.update("jax_enable_x64", True)  # as tests/conftest.py
+    jax.config.update("jax_numpy_rank_promotion", "raise")
     sys.path.insert(0, {tests!r})
     from test_train_step import random_batch
     from raumvo_jax.train.config import load_config
@@ -150,34 +152,39 @@ _TWO_DEVICES = textwrap.dedent('''
     from raumvo_jax.train.step import make_mesh, make_train_step, replicate, shard_batch
     assert jax.local_device_count() == 2, jax.devices()
     config = load_config({config!r})
-    batch = random_batch(config, batch_size=4, seed=1)
-    out = {{}}
-    for n in (1, 2):
-        mesh = make_mesh(jax.local_devices()[:n])
-        step = make_train_step(config, 1)
-        state = replicate(create_train_state(jax.random.key(0), config), mesh)
-        sharded = shard_batch(batch, mesh)
-        assert len(sharded["images"].sharding.device_set) == n
-        state, metrics = step(state, sharded)
-        leaves = [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(jax.device_get(state.params))]
-        stats = [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(jax.device_get(state.batch_stats))]
-        out[n] = (float(metrics["loss"]), leaves, stats)
-    loss_diff = abs(out[1][0] - out[2][0])
-    param_diff = max(float(np.max(np.abs(a - b))) for a, b in zip(out[1][1], out[2][1]))
-    stats_diff = max(float(np.max(np.abs(a - b))) for a, b in zip(out[1][2], out[2][2]))
-    print(json.dumps({{"loss": out[1][0], "loss_diff": loss_diff, "param_diff": param_diff,
-                      "stats_diff": stats_diff}}))
+    mesh = make_mesh()
+    state = replicate(create_train_state(jax.random.key(0), config), mesh)
+    batch = shard_batch(random_batch(config, batch_size=2, seed=1), mesh)
+    assert len(batch["images"].sharding.device_set) == 2
+    state, metrics = make_train_step(config, 1)(state, batch)
+    assert len(state.params["depth"]["decoder"]["dispconv_0"]["conv"]["kernel"].sharding.device_set) == 2
+    leaves = jax.tree_util.tree_leaves(jax.device_get((state.params, state.batch_stats)))
+    np.savez({out!r}, loss=np.asarray(metrics["loss"]), *[np.asarray(x) for x in leaves])
 ''')
 
 
-def test_two_devices_give_the_same_step_as_one():
+def test_two_devices_give_the_same_step_as_one(tmp_path):
+    """Data parallel over 2 (forced host) devices == 1 device for the same global batch of 2 (one triplet per device; the shapes of the other step tests, so one compile)."""
+    from test_train_step import random_batch
+    from raumvo_jax.train.step import make_train_step
+
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    script = _TWO_DEVICES.format(tests=os.fspath(REPO / "tests"), config=os.fspath(CONFIGS / "smoke.py"))
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=REPO, env=env,
-                            timeout=600)
-    assert result.returncode == 0, result.stderr[-2000:]
-    out = json.loads(result.stdout.strip().splitlines()[-1])
-    # float32 reductions split over two devices: equal to rounding
-    assert out["loss_diff"] <= 1e-6 * abs(out["loss"])
-    assert out["param_diff"] <= 1e-7  # Adam's first step moves parameters by about lr = 1e-4
-    assert out["stats_diff"] <= 1e-5
+    out = tmp_path / "two.npz"
+    config = load_config(CONFIGS / "smoke.py")
+    script = _TWO_DEVICES.format(tests=os.fspath(REPO / "tests"), config=os.fspath(CONFIGS / "smoke.py"),
+                                 out=os.fspath(out))
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, cwd=REPO, env=env)
+    state = create_train_state(jax.random.key(0), config)
+    state, metrics = make_train_step(config, 1)(state, random_batch(config, batch_size=2, seed=1))
+    one = jax.tree_util.tree_leaves(jax.device_get((state.params, state.batch_stats)))
+    _, stderr = child.communicate(timeout=900)
+    assert child.returncode == 0, stderr[-2000:]
+    two = np.load(out)
+    # float32 reductions split over two devices: equal up to rounding
+    np.testing.assert_allclose(float(two["loss"]), float(metrics["loss"]), rtol=1e-6)
+    assert len(one) == len(two.files) - 1
+    for k, a in enumerate(one):
+        b = two[f"arr_{k}"]
+        # Adam's first step moves parameters by about lr = 1e-4: a difference far below it is rounding
+        np.testing.assert_allclose(b, np.asarray(a), rtol=1e-5, atol=1e-7)

@@ -100,8 +100,8 @@ def _f2f_rotations(omega_net, keypoints_a, keypoints_b, weights, K, f2f_config):
 
     bearings_a = bearings_from_matches(keypoints_a, K)
     bearings_b = bearings_from_matches(keypoints_b, K)
-    result = solve_f2f(bearings_a, bearings_b, so3.exp(omega_net), weights, adjoint="implicit",
-                       max_steps=int(f2f_config["max_steps"]))
+    result = solve_f2f(bearings_a, bearings_b, so3.exp(omega_net), weights, adjoint="stop",
+                       max_steps=int(f2f_config["max_steps"]), min_matches=int(f2f_config["min_matches"]))
     enough = jnp.sum(weights > 0, axis=-1) >= int(f2f_config["min_matches"])
     ok = result.success & enough & jnp.all(jnp.isfinite(result.log_rotation), axis=-1)
     return jnp.where(ok[:, None], result.log_rotation, omega_net), ok

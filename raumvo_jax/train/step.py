@@ -68,9 +68,8 @@ def _f2f_rotation(batch, omega_network, f2f_config):
     if adjoint == "stop":
         omega_init = jax.lax.stop_gradient(omega_init)
     R_init = so3.exp(omega_init)
-    solver_adjoint = "implicit" if adjoint == "stop" else adjoint
-    result = solve_f2f(bearings_a, bearings_b, R_init, weights, adjoint=solver_adjoint,
-                       max_steps=int(f2f_config["max_steps"]))
+    result = solve_f2f(bearings_a, bearings_b, R_init, weights, adjoint=adjoint,
+                       max_steps=int(f2f_config["max_steps"]), min_matches=int(f2f_config["min_matches"]))
     enough = jnp.sum(weights > 0, axis=-1) >= int(f2f_config["min_matches"])
     success = result.success & enough & jnp.all(jnp.isfinite(result.log_rotation), axis=-1)
     log_rotation = result.log_rotation

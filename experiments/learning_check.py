@@ -1,0 +1,81 @@
+"""Learning check of a training run on held-out sequences (issue 7).
+
+Simple-Mono-VO (best phase-1 checkpoint, pose network alone), RAUM-VO (best phase-2
+checkpoint with F2F rotations from the match cache) and the phase-2 network alone, against a
+constant-velocity baseline (the same forward motion every frame: a straight line, 7-DoF aligned).
+
+    python experiments/learning_check.py --run RUN --data TEST_ROOT [--seqs 09 10] [--out result.json]
+
+Prints a table and one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", required=True)
+    parser.add_argument("--data", required=True, help="KITTI-layout root of the test sequences (matches in ROOT/matches)")
+    parser.add_argument("--seqs", nargs="*", default=None)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+
+    from raumvo_jax.data import open_kitti_sequence, split_names
+    from raumvo_jax.eval import evaluate_sequence
+    from raumvo_jax.features.cache import load_match_cache
+    from raumvo_jax.geometry import se3
+    from raumvo_jax.train import load_model
+    from raumvo_jax.train.checkpoint import latest_step
+    from raumvo_jax.train.loop import _EvalFrames, evaluate_odometry
+
+    names = args.seqs or split_names(args.data, "all")
+    sequences = [open_kitti_sequence(args.data, n) for n in names]
+    caches = {}
+    for seq in sequences:
+        path = os.path.join(args.data, "matches", f"{seq.name}.npz")
+        if os.path.isfile(path):
+            caches[seq.name] = load_match_cache(path)
+    results = {}
+    # constant velocity: unit forward motion, no rotation (the scale is fitted by the 7-DoF alignment)
+    per_seq = {}
+    for seq in sequences:
+        n = seq.num_frames
+        T_rel = np.broadcast_to(np.eye(4), (n - 1, 4, 4)).copy()
+        T_rel[:, 2, 3] = 1.0
+        m = evaluate_sequence(seq.poses, se3.accumulate(T_rel), align="7dof")
+        per_seq[seq.name] = {k: m[k] for k in ("t_err", "r_err", "ate")}
+    results["constant_velocity"] = {"sequences": per_seq,
+                                    **{k: float(np.mean([v[k] for v in per_seq.values()])) for k in ("t_err", "r_err", "ate")}}
+    frames = None
+    for which, label, use_f2f in (("simple_mono_vo", "simple_mono_vo", False), ("raumvo", "raumvo_network", False),
+                                  ("raumvo", "raumvo", True)):
+        if latest_step(args.run, which) is None:
+            continue
+        model = load_model(args.run, which)
+        if frames is None:
+            frames = _EvalFrames(sequences, model.image_size, None)
+        ev = evaluate_odometry(model, frames, model.config, caches if use_f2f else None, use_f2f=use_f2f)
+        ev["epoch"] = model.meta.get("epoch")
+        results[label] = ev
+    print(f"{'method':<20} {'t_err %':>8} {'r_err deg/100m':>15} {'ATE m':>8}")
+    for label, ev in results.items():
+        fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
+        print(f"{label:<20} {fmt(ev['t_err']):>8} {fmt(ev['r_err']):>15} {fmt(ev['ate']):>8}")
+    line = json.dumps({"learning_check": results, "run": args.run, "data": args.data})
+    if args.out:
+        with open(args.out + ".tmp", "w") as f:
+            f.write(line + "\n")
+        os.replace(args.out + ".tmp", args.out)
+    print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
