@@ -22,7 +22,7 @@ import numpy as np
 
 from raumvo_jax.nets import disparity_to_depth
 from raumvo_jax.train.checkpoint import CHECKPOINT_KINDS, latest_step, read_run_config, restore_checkpoint
-from raumvo_jax.train.state import create_train_state, make_models
+from raumvo_jax.train.state import abstract_train_state, make_models
 
 __all__ = ["Model", "load_model", "model_from_state"]
 
@@ -103,7 +103,6 @@ def load_model(checkpoint_dir, which: str = "raumvo") -> Model:
     if latest_step(run_dir, which) is None:
         have = [k for k in CHECKPOINT_KINDS if latest_step(run_dir, k) is not None]
         raise FileNotFoundError(f"{os.fspath(run_dir)}: no '{which}' checkpoint (has: {', '.join(have) or 'none'})")
-    template = jax.eval_shape(lambda: create_train_state(jax.random.key(0), {**config, "model": {
-        **config["model"], "pretrained": None}}))
+    template = abstract_train_state(config)
     state, meta = restore_checkpoint(run_dir, which, template)
     return model_from_state(config, state.params, state.batch_stats, which=which, meta=meta)

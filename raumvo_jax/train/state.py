@@ -19,7 +19,7 @@ import optax
 
 from raumvo_jax.nets import DepthNet, PoseNet
 
-__all__ = ["TrainState", "create_train_state", "make_models", "make_optimizer", "set_learning_rate",
+__all__ = ["TrainState", "create_train_state", "abstract_train_state", "make_models", "make_optimizer", "set_learning_rate",
            "learning_rate", "compute_dtype"]
 
 
@@ -102,6 +102,26 @@ def create_train_state(rng, config: dict) -> TrainState:
         num_skipped=jnp.zeros((), jnp.int32),
         tx=tx,
     )
+
+
+def abstract_train_state(config: dict) -> TrainState:
+    """The :class:`TrainState` of a config as ``jax.ShapeDtypeStruct`` leaves (no values, no compile).
+
+    The restore target of a checkpoint (:func:`raumvo_jax.train.checkpoint.restore_checkpoint`).
+    """
+    width, height = config["data"]["image_size"]
+    depth_net, pose_net = make_models(config["model"])
+    dummy = jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32)
+    key = jax.random.key(0)
+    depth_vars = jax.eval_shape(lambda x: depth_net.init(key, x, train=False), dummy)
+    pose_vars = jax.eval_shape(lambda x: pose_net.init(key, x, x, train=False), dummy)
+    params = {"depth": depth_vars["params"], "pose": pose_vars["params"]}
+    tx = make_optimizer(config["optim"])
+    scalar = jax.ShapeDtypeStruct((), jnp.int32)
+    return TrainState(step=scalar, params=params,
+                      batch_stats={"depth": depth_vars["batch_stats"], "pose": pose_vars["batch_stats"]},
+                      opt_state=jax.eval_shape(tx.init, params), rng=jax.ShapeDtypeStruct((2,), jnp.uint32),
+                      num_skipped=scalar, tx=tx)
 
 
 def host_init(abstract_variables, rng, stream: int):
