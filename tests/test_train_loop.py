@@ -184,7 +184,11 @@ def test_two_devices_give_the_same_step_as_one(tmp_path):
     # float32 reductions split over two devices: equal up to rounding
     np.testing.assert_allclose(float(two["loss"]), float(metrics["loss"]), rtol=1e-6)
     assert len(one) == len(two.files) - 1
-    for k, a in enumerate(one):
-        b = two[f"arr_{k}"]
-        # Adam's first step moves parameters by about lr = 1e-4: a difference far below it is rounding
-        np.testing.assert_allclose(b, np.asarray(a), rtol=1e-5, atol=1e-7)
+    lr = config["optim"]["learning_rate"]
+    diffs = np.concatenate([np.abs(two[f"arr_{k}"] - np.asarray(a)).ravel() for k, a in enumerate(one)])
+    # Adam's first step is lr * g / (|g| + eps): it normalises every gradient element, so the
+    # rounding of a near-zero gradient element (summed in another order over two devices) can
+    # move that parameter by a visible fraction of lr. Nearly all elements agree to 1e-7 (0.1 % of
+    # the step); none may differ by 1 % of the step.
+    assert np.mean(diffs <= 1e-7) > 0.999, np.mean(diffs <= 1e-7)
+    assert diffs.max() <= 0.01 * lr, diffs.max()
