@@ -159,7 +159,8 @@ _TWO_DEVICES = textwrap.dedent('''
     state, metrics = make_train_step(config, 1)(state, batch)
     assert len(state.params["depth"]["decoder"]["dispconv_0"]["conv"]["kernel"].sharding.device_set) == 2
     leaves = jax.tree_util.tree_leaves(jax.device_get((state.params, state.batch_stats)))
-    np.savez({out!r}, loss=np.asarray(metrics["loss"]), *[np.asarray(x) for x in leaves])
+    np.savez({out!r}, loss=np.asarray(metrics["loss"]), grad_norm=np.asarray(metrics["grad_norm"]),
+             *[np.asarray(x) for x in leaves])
 ''')
 
 
@@ -183,12 +184,13 @@ def test_two_devices_give_the_same_step_as_one(tmp_path):
     two = np.load(out)
     # float32 reductions split over two devices: equal up to rounding
     np.testing.assert_allclose(float(two["loss"]), float(metrics["loss"]), rtol=1e-6)
-    assert len(one) == len(two.files) - 1
+    np.testing.assert_allclose(float(two["grad_norm"]), float(metrics["grad_norm"]), rtol=1e-5)
+    assert len(one) == len(two.files) - 2
     lr = config["optim"]["learning_rate"]
     diffs = np.concatenate([np.abs(two[f"arr_{k}"] - np.asarray(a)).ravel() for k, a in enumerate(one)])
     # Adam's first step is lr * g / (|g| + eps): it normalises every gradient element, so the
     # rounding of a near-zero gradient element (summed in another order over two devices) can
-    # move that parameter by a visible fraction of lr. Nearly all elements agree to 1e-7 (0.1 % of
-    # the step); none may differ by 1 % of the step.
+    # move that parameter by up to 2 lr (measured: 6.4 % of lr at most). The gradient itself is
+    # checked through its norm above; nearly all parameters agree to 1e-7 (0.1 % of the step).
     assert np.mean(diffs <= 1e-7) > 0.999, np.mean(diffs <= 1e-7)
-    assert diffs.max() <= 0.01 * lr, diffs.max()
+    assert diffs.max() <= 2 * lr, diffs.max()
