@@ -1,0 +1,170 @@
+"""Train state of both networks (the flax imagenet example's ``create_train_state``).
+
+``TrainState`` is a pytree: ``step`` (int32), ``params`` and ``batch_stats``
+(dicts ``{"depth": ..., "pose": ...}``), ``opt_state`` (optax Adam wrapped in
+``inject_hyperparams``, so the learning rate lives in the state and is
+checkpointed with it), ``rng`` (a uint32 PRNG key array), ``num_skipped``
+(updates skipped for a non-finite loss or gradient). ``tx`` is static.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from raumvo_jax.nets import DepthNet, PoseNet
+
+__all__ = ["TrainState", "create_train_state", "abstract_train_state", "make_models", "make_optimizer", "set_learning_rate",
+           "learning_rate", "compute_dtype"]
+
+
+class TrainState(flax.struct.PyTreeNode):
+    step: jax.Array
+    params: Any
+    batch_stats: Any
+    opt_state: Any
+    rng: jax.Array
+    num_skipped: jax.Array
+    tx: optax.GradientTransformation = flax.struct.field(pytree_node=False)
+
+
+def compute_dtype(model_config: dict):
+    names = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+    name = model_config.get("dtype", "float32")
+    if name not in names:
+        raise ValueError(f"config model.dtype must be one of {sorted(names)}, got {name!r}")
+    return names[name]
+
+
+def make_models(model_config: dict):
+    """``(DepthNet, PoseNet)`` modules for a config's ``model`` section."""
+    dtype = compute_dtype(model_config)
+    sizes = tuple(model_config.get("encoder_blocks", (2, 2, 2, 2)))
+    divisor = int(model_config.get("width_divisor", 1))
+    return (DepthNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor),
+            PoseNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor))
+
+
+_OPTIMIZERS: dict = {}
+
+
+def make_optimizer(optim_config: dict) -> optax.GradientTransformation:
+    """Adam with the learning rate as an injected (checkpointed, settable) hyperparameter.
+
+    One object per setting: ``tx`` is a static field of :class:`TrainState`, so a new object
+    would make ``jit`` compile the step again for every new state.
+    """
+    key = (float(optim_config["learning_rate"]), float(optim_config["b1"]), float(optim_config["b2"]))
+    if key not in _OPTIMIZERS:
+        _OPTIMIZERS[key] = optax.inject_hyperparams(optax.adam)(learning_rate=key[0], b1=key[1], b2=key[2])
+    return _OPTIMIZERS[key]
+
+
+def create_train_state(rng, config: dict) -> TrainState:
+    """Fresh parameters of both networks at the config's image size, Adam state, step 0.
+
+    rng: a PRNG key; config: the full config dict (``data.image_size``,
+    ``model``, ``optim``). ``model.pretrained`` (a torchvision resnet18 .pth)
+    replaces both encoders' initial weights (:mod:`raumvo_jax.nets.convert`).
+    """
+    width, height = config["data"]["image_size"]
+    depth_net, pose_net = make_models(config["model"])
+    if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
+        rng = jax.random.key_data(rng)
+    rng = jnp.asarray(rng, jnp.uint32)
+    dummy = jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32)
+    key = jax.random.key(0)
+    depth_vars = host_init(jax.eval_shape(lambda x: depth_net.init(key, x, train=False), dummy), rng, 1)
+    pose_vars = host_init(jax.eval_shape(lambda x: pose_net.init(key, x, x, train=False), dummy), rng, 2)
+    params = {"depth": depth_vars["params"], "pose": pose_vars["params"]}
+    batch_stats = {"depth": depth_vars["batch_stats"], "pose": pose_vars["batch_stats"]}
+    pretrained = config["model"].get("pretrained")
+    if pretrained:
+        from raumvo_jax.nets.convert import load_torchvision_resnet18, encoder_variables
+
+        weights = load_torchvision_resnet18(pretrained)
+        for name, channels in (("depth", 3), ("pose", 6)):
+            enc_params, enc_stats = encoder_variables(weights, num_input_channels=channels)
+            params[name] = {**params[name], "encoder": enc_params}
+            batch_stats[name] = {**batch_stats[name], "encoder": enc_stats}
+    tx = make_optimizer(config["optim"])
+    return TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        batch_stats=batch_stats,
+        opt_state=tx.init(params),
+        rng=rng,
+        num_skipped=jnp.zeros((), jnp.int32),
+        tx=tx,
+    )
+
+
+def abstract_train_state(config: dict) -> TrainState:
+    """The :class:`TrainState` of a config as ``jax.ShapeDtypeStruct`` leaves (no values, no compile).
+
+    The restore target of a checkpoint (:func:`raumvo_jax.train.checkpoint.restore_checkpoint`).
+    """
+    width, height = config["data"]["image_size"]
+    depth_net, pose_net = make_models(config["model"])
+    dummy = jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32)
+    key = jax.random.key(0)
+    depth_vars = jax.eval_shape(lambda x: depth_net.init(key, x, train=False), dummy)
+    pose_vars = jax.eval_shape(lambda x: pose_net.init(key, x, x, train=False), dummy)
+    params = {"depth": depth_vars["params"], "pose": pose_vars["params"]}
+    tx = make_optimizer(config["optim"])
+    scalar = jax.ShapeDtypeStruct((), jnp.int32)
+    return TrainState(step=scalar, params=params,
+                      batch_stats={"depth": depth_vars["batch_stats"], "pose": pose_vars["batch_stats"]},
+                      opt_state=jax.eval_shape(tx.init, params), rng=jax.ShapeDtypeStruct((2,), jnp.uint32),
+                      num_skipped=scalar, tx=tx)
+
+
+def host_init(abstract_variables, rng, stream: int):
+    """Initial values for the shapes of ``abstract_variables``, drawn with numpy on the host.
+
+    Flax's initialisers under ``jit`` cost minutes of XLA compilation on a CPU (one threefry
+    per parameter) and seconds per op eagerly; drawing the same distributions with numpy is
+    instant: convolution kernels lecun-normal (Flax's default: truncated normal, variance
+    1 / fan_in), biases 0, BatchNorm scale 1 / bias 0, running mean 0 / variance 1.
+    Deterministic in (rng key data, stream).
+    """
+    seed = [int(v) for v in np.asarray(jax.device_get(rng)).ravel()] + [int(stream)]
+    generator = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed)))
+
+    def init(path, leaf):
+        name = getattr(path[-1], "key", str(path[-1]))
+        shape, dtype = leaf.shape, leaf.dtype
+        if name == "kernel":
+            fan_in = int(np.prod(shape[:-1]))
+            # truncated to 2 std, rescaled so the variance is 1 / fan_in (jax's variance_scaling)
+            std = np.sqrt(1.0 / fan_in) / 0.87962566103423978
+            values = generator.standard_normal(shape)
+            bad = np.abs(values) > 2
+            while bad.any():
+                values[bad] = generator.standard_normal(int(bad.sum()))
+                bad = np.abs(values) > 2
+            return jnp.asarray(values * std, dtype)
+        if name in ("scale", "var"):
+            return jnp.ones(shape, dtype)
+        if name in ("bias", "mean"):
+            return jnp.zeros(shape, dtype)
+        raise ValueError(f"host_init: no initialiser for parameter {jax.tree_util.keystr(path)}")
+
+    return jax.tree_util.tree_map_with_path(init, abstract_variables)
+
+
+def learning_rate(state: TrainState) -> float:
+    return float(state.opt_state.hyperparams["learning_rate"])
+
+
+def set_learning_rate(state: TrainState, value: float) -> TrainState:
+    """A state whose optimiser uses ``value`` from the next step on (moments untouched)."""
+    hyper = dict(state.opt_state.hyperparams)
+    old = hyper["learning_rate"]
+    hyper["learning_rate"] = jnp.asarray(value, dtype=old.dtype)
+    return state.replace(opt_state=state.opt_state._replace(hyperparams=hyper))
