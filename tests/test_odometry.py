@@ -1,0 +1,248 @@
+"""Odometry core: chaining, selection and fallbacks, padding, batching, atomic writes."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from raumvo_jax import odometry
+from raumvo_jax.features import Matches
+from raumvo_jax.geometry import camera, se3, so3
+
+
+def _random_motions(rng, num, rot_scale=0.05, trans_scale=1.0):
+    omega = rng.normal(size=(num, 3)) * rot_scale
+    t = rng.normal(size=(num, 3)) * trans_scale
+    return se3.from_rotation_translation(so3.exp(omega), t)
+
+
+def test_chain_matches_a_loop_of_products_and_inverts_relative():
+    rng = np.random.default_rng(0)
+    T_rel = _random_motions(rng, 37)
+    T_w = odometry.chain(T_rel)
+    expect = [np.eye(4)]
+    for T in T_rel:
+        expect.append(expect[-1] @ T)
+    np.testing.assert_allclose(T_w, np.stack(expect), atol=1e-12)
+    np.testing.assert_allclose(se3.relative_consecutive(T_w), T_rel, atol=1e-12)
+    with pytest.raises(ValueError, match="T_rel"):
+        odometry.chain(np.zeros((3, 3, 4)))
+
+
+def test_select_motion_takes_other_estimates_only_where_they_succeeded():
+    rng = np.random.default_rng(1)
+    T_pn, T_other = _random_motions(rng, 5), _random_motions(rng, 5)
+    R_ok = np.array([True, False, True, False, True])
+    t_ok = np.array([False, False, True, True, False])
+    R_other = T_other[:, :3, :3].copy()
+    R_other[4] = np.nan  # a "success" with a non-finite value must still fall back
+    T, rs, ts = odometry.select_motion(T_pn[:, :3, :3], T_pn[:, :3, 3], R_other, R_ok, T_other[:, :3, 3], t_ok,
+                                       rotation_name="f2f", translation_name="pnp")
+    assert list(rs) == ["f2f", "pose_net", "f2f", "pose_net", "pose_net"]
+    assert list(ts) == ["pose_net", "pose_net", "pnp", "pnp", "pose_net"]
+    for p in range(5):
+        R_expect = T_other[p, :3, :3] if rs[p] == "f2f" else T_pn[p, :3, :3]
+        t_expect = T_other[p, :3, 3] if ts[p] == "pnp" else T_pn[p, :3, 3]
+        np.testing.assert_array_equal(T[p, :3, :3], R_expect)
+        np.testing.assert_array_equal(T[p, :3, 3], t_expect)
+        np.testing.assert_array_equal(T[p, 3], [0, 0, 0, 1])
+
+
+def test_substitute_ground_truth_swaps_one_part():
+    rng = np.random.default_rng(2)
+    pred, gt = _random_motions(rng, 4), _random_motions(rng, 4)
+    rot = odometry.substitute_ground_truth(pred, gt, "rotation")
+    np.testing.assert_array_equal(rot[:, :3, :3], gt[:, :3, :3])
+    np.testing.assert_array_equal(rot[:, :3, 3], pred[:, :3, 3])
+    trans = odometry.substitute_ground_truth(pred, gt, "translation")
+    np.testing.assert_array_equal(trans[:, :3, :3], pred[:, :3, :3])
+    np.testing.assert_array_equal(trans[:, :3, 3], gt[:, :3, 3])
+    np.testing.assert_allclose(odometry.substitute_ground_truth(rot, gt, "translation"), gt, atol=0)
+    with pytest.raises(ValueError, match="part"):
+        odometry.substitute_ground_truth(pred, gt, "scale")
+
+
+def test_pad_matches_keeps_the_most_confident_and_weights_by_threshold():
+    m1 = Matches(np.arange(10, dtype=np.float32).reshape(5, 2), np.arange(10, 20, dtype=np.float32).reshape(5, 2),
+                 np.array([0.5, 0.95, 0.99, 0.2, 0.91], np.float32))
+    m2 = Matches.empty()
+    kp_a, kp_b, w, used = odometry.pad_matches([m1, m2], max_matches=4, confidence_threshold=0.9)
+    assert kp_a.shape == (2, 4, 2) and w.shape == (2, 4) and kp_a.dtype == np.float32
+    # order by confidence: 0.99 (idx 2), 0.95 (1), 0.91 (4), 0.5 (0); 0.2 dropped
+    np.testing.assert_array_equal(kp_a[0], m1.keypoints_a[[2, 1, 4, 0]])
+    np.testing.assert_array_equal(kp_b[0], m1.keypoints_b[[2, 1, 4, 0]])
+    np.testing.assert_array_equal(w[0], [1, 1, 1, 0])
+    np.testing.assert_array_equal(w[1], 0)
+    np.testing.assert_array_equal(used, [3, 0])
+
+
+def test_rescale_pixels_agrees_with_resized_intrinsics():
+    rng = np.random.default_rng(3)
+    K = camera.intrinsics_matrix(718.0, 718.0, 607.0, 185.0)
+    points = np.concatenate([rng.uniform(-5, 5, (20, 2)), rng.uniform(4, 40, (20, 1))], axis=1)
+    pix, _ = camera.project(points[None], K[None])
+    K_small = camera.resize_intrinsics(K, (1241, 376), (640, 192))
+    pix_small, _ = camera.project(points[None], K_small[None])
+    np.testing.assert_allclose(odometry.rescale_pixels(pix[0], (1241, 376), (640, 192)), pix_small[0], atol=1e-9)
+
+
+def test_settings_reject_unknown_modes_and_bad_numbers():
+    with pytest.raises(ValueError, match="mode 'posenet'"):
+        odometry.OdometrySettings(mode="posenet")
+    with pytest.raises(ValueError, match="f2f_init"):
+        odometry.OdometrySettings(f2f_init="zero")
+    with pytest.raises(ValueError, match="batch_size"):
+        odometry.OdometrySettings(batch_size=0)
+
+
+class _IndexOracle:
+    """A pose function that reads the frame index painted in the image and returns the
+    ground-truth motion of that pair: tests batching, pair order and chaining exactly."""
+
+    def __init__(self, T_w):
+        self.vectors = np.asarray(se3.to_pose_vector(se3.relative_consecutive(T_w)), np.float32)
+        self.calls = 0
+
+    def __call__(self, images_a, images_b):
+        self.calls += 1
+        ia = np.rint(images_a[:, 0, 0, 0] * 100).astype(int)
+        ib = np.rint(images_b[:, 0, 0, 0] * 100).astype(int)
+        assert np.all(ib == ia + 1)
+        return self.vectors[ia]
+
+
+def _painted_frames(num, reads):
+    def frame(i):
+        reads.append(i)
+        return np.full((4, 6, 3), i / 100.0, np.float32)
+    return frame
+
+
+def _trajectory(rng, num):
+    T_rel = _random_motions(rng, num - 1, rot_scale=0.02, trans_scale=0.5)
+    return odometry.chain(T_rel)
+
+
+def test_pose_net_mode_chains_batched_predictions_in_order():
+    rng = np.random.default_rng(4)
+    T_w = _trajectory(rng, 12)
+    oracle, reads = _IndexOracle(T_w), []
+    res = odometry.run_odometry("07", 12, _painted_frames(12, reads), oracle,
+                                odometry.OdometrySettings(mode="pose_net", batch_size=4))
+    assert oracle.calls == 3  # 11 pairs in batches of 4, the last one padded
+    assert sorted(reads) == list(range(12))  # every frame read once
+    np.testing.assert_allclose(res.T_w_cam, T_w, atol=2e-5)
+    assert res.counts == {"rotation_source": {"pose_net": 11}, "translation_source": {"pose_net": 11}}
+    assert res.diagnostics.f2f_steps.tolist() == [-1] * 11
+
+
+def test_run_odometry_refuses_missing_inputs_before_work():
+    oracle = _IndexOracle(_trajectory(np.random.default_rng(5), 3))
+    reads = []
+    with pytest.raises(ValueError, match="at least 2"):
+        odometry.run_odometry("x", 1, _painted_frames(1, reads), oracle, odometry.OdometrySettings(mode="pose_net"))
+    with pytest.raises(ValueError, match="needs matches"):
+        odometry.run_odometry("x", 3, _painted_frames(3, reads), oracle, odometry.OdometrySettings(mode="raumvo"))
+    with pytest.raises(ValueError, match="depth network"):
+        odometry.run_odometry("x", 3, _painted_frames(3, reads), oracle, odometry.OdometrySettings(mode="pnp"),
+                              K=np.eye(3), pair_matches=lambda i: Matches.empty())
+    assert reads == []
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        odometry.run_odometry("x", 3, _painted_frames(3, reads), lambda a, b: np.full((a.shape[0], 6), np.nan),
+                              odometry.OdometrySettings(mode="pose_net"))
+
+
+class _RecordingSolver:
+    """Test double for the F2F solve: records its starts and answers a fixed rotation per
+    pair, failing where told; checks the mode logic (starts, fallbacks, counting)."""
+
+    def __init__(self, rotations, fail):
+        self.rotations, self.fail, self.inits, self.pair = rotations, set(fail), [], 0
+
+    def __call__(self, kp_a, kp_b, weights, K, R_init):
+        b = kp_a.shape[0]
+        idx = np.rint(kp_a[:, 0, 0]).astype(int)  # the test paints the pair index into keypoint 0
+        self.inits.extend(np.asarray(R_init)[i] for i in range(b))
+        success = np.array([i not in self.fail for i in idx])
+        return {"rotation": self.rotations[np.clip(idx, 0, len(self.rotations) - 1)],
+                "translation": np.tile([0.0, 0.0, 1.0], (b, 1)), "eigenvalue_ratio": np.full(b, 0.01),
+                "num_steps": np.full(b, 7), "success": success}
+
+
+def _index_matches(num_matches):
+    def pair_matches(i):
+        kp = np.full((num_matches, 2), float(i), np.float32)
+        return Matches(kp, kp.copy(), np.ones(num_matches, np.float32))
+    return pair_matches
+
+
+@pytest.mark.parametrize("init", ["pose_net", "identity", "constant"])
+def test_raumvo_mode_starts_f2f_as_asked_and_falls_back_where_it_fails(init):
+    rng = np.random.default_rng(6)
+    T_w = _trajectory(rng, 7)
+    oracle = _IndexOracle(T_w)
+    R_f2f = _random_motions(rng, 6)[:, :3, :3]
+    solver = _RecordingSolver(R_f2f, fail={2})
+    settings = odometry.OdometrySettings(mode="raumvo", f2f_init=init, batch_size=4, max_matches=16, min_matches=8)
+    res = odometry.run_odometry("s", 7, _painted_frames(7, []), oracle, settings, K=np.eye(3),
+                                pair_matches=_index_matches(10), f2f_solver=solver)
+    T_pn = np.asarray(se3.from_pose_vector(oracle.vectors.astype(np.float64)))
+    assert list(res.diagnostics.rotation_source) == ["f2f", "f2f", "pose_net", "f2f", "f2f", "f2f"]
+    assert res.counts["rotation_source"] == {"f2f": 5, "pose_net": 1}
+    assert res.summary()["f2f_failed"] == 1
+    for p in range(6):
+        R_expect = T_pn[p, :3, :3] if p == 2 else R_f2f[p]
+        np.testing.assert_allclose(res.T_rel[p, :3, :3], R_expect, atol=1e-6)
+        np.testing.assert_allclose(res.T_rel[p, :3, 3], T_pn[p, :3, 3], atol=1e-6)  # translation: pose net
+    inits = np.stack(solver.inits)[:6]
+    if init == "pose_net":
+        np.testing.assert_allclose(inits, T_pn[:, :3, :3], atol=1e-6)
+    elif init == "identity":
+        np.testing.assert_array_equal(inits, np.broadcast_to(np.eye(3), (6, 3, 3)))
+    else:  # constant motion: the previous pair's final rotation, identity for the first
+        np.testing.assert_array_equal(inits[0], np.eye(3))
+        np.testing.assert_allclose(inits[1:], res.T_rel[:-1, :3, :3], atol=1e-6)
+    np.testing.assert_array_equal(res.diagnostics.matches_used, 10)
+
+
+def test_pairs_with_too_few_matches_use_the_pose_network():
+    rng = np.random.default_rng(7)
+    T_w = _trajectory(rng, 4)
+    solver = _RecordingSolver(_random_motions(rng, 3)[:, :3, :3], fail=())
+    settings = odometry.OdometrySettings(mode="raumvo", batch_size=2, max_matches=8, min_matches=8)
+    res = odometry.run_odometry("s", 4, _painted_frames(4, []), _IndexOracle(T_w), settings, K=np.eye(3),
+                                pair_matches=_index_matches(5), f2f_solver=solver)
+    assert list(res.diagnostics.rotation_source) == ["pose_net"] * 3
+    assert not res.diagnostics.f2f_success.any()
+
+
+def test_atomic_write_leaves_old_file_when_interrupted(tmp_path, monkeypatch):
+    path = tmp_path / "09.diagnostics.csv"
+    odometry.atomic_write_text(path, "old\n")
+
+    def crash(src, dst):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(KeyboardInterrupt):
+        odometry.atomic_write_text(path, "new\n")
+    assert path.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["09.diagnostics.csv"]
+
+
+def test_diagnostics_round_trip_through_csv(tmp_path):
+    d = odometry.PairDiagnostics.empty(3)
+    d.matches_used[:] = [12, 0, 40]
+    d.f2f_success[:] = [True, False, True]
+    d.eigenvalue_ratio[:] = [0.01, np.nan, 0.2]
+    d.f2f_steps[:] = [5, -1, 9]
+    d.rotation_source[:] = ["f2f", "pose_net", "f2f"]
+    path = tmp_path / "x.csv"
+    odometry.atomic_write_text(path, d.to_csv())
+    back = odometry.load_diagnostics(path)
+    np.testing.assert_array_equal(back.matches_used, d.matches_used)
+    np.testing.assert_array_equal(back.f2f_success, d.f2f_success)
+    np.testing.assert_allclose(back.eigenvalue_ratio, d.eigenvalue_ratio)
+    assert list(back.rotation_source) == list(d.rotation_source)
