@@ -1,0 +1,340 @@
+"""What every experiment script shares: inputs (synthetic world or KITTI), odometry runs,
+scoring, markdown + CSV tables, PNG plots, and the line that says where they are.
+
+An experiment script defines a ``CONFIG`` dict and a ``main(argv=None) -> dict`` that calls,
+in order, :func:`parse_args`, :func:`prepare` (the synthetic world, its matches and a small
+trained model, cached under ``--work``; or ``--kitti ROOT`` with ``--checkpoint``),
+:func:`run_modes` / :func:`score`, :func:`write_table`, :func:`plot_trajectories` and
+:func:`report`.
+
+Tables are rows ``{"method", "metric", "source", <column>: value}``: ``source`` is ``ours``
+or ``paper`` (the published numbers of ``paper_numbers``, shown beside ours when the run is
+on KITTI and printed in a separate block on the synthetic world, whose numbers are not
+comparable to KITTI's).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import dataclasses
+import io
+import json
+import os
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+HERE = pathlib.Path(__file__).resolve().parent
+REPO = HERE.parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+import paper_numbers  # noqa: E402
+
+from raumvo_jax import odometry  # noqa: E402
+from raumvo_jax.odometry import atomic_write_text  # noqa: E402
+
+METRICS = paper_numbers.METRICS
+METRIC_LABELS = paper_numbers.METRIC_LABELS
+
+# The synthetic world and model the scripts share when no --kitti is given. "smoke" is the
+# seconds-long setting of the tests; "cpu_small" gives numbers worth reading on a laptop.
+WORLDS = {
+    "smoke": {"world": {"sequences": ["00", "01"], "frames": 8, "image_size": [64, 32], "seed": 0},
+              "train_config": "smoke", "train_overrides": [], "matcher": "sift"},
+    "cpu_small": {"world": {"sequences": ["00", "01", "02", "03"], "frames": 120, "image_size": [384, 128],
+                            "seed": 0},
+                  "train_config": "cpu_small", "train_overrides": [], "matcher": "sift"},
+}
+
+
+@dataclasses.dataclass
+class Setup:
+    """Inputs of an experiment: where the frames, matches, ground truth and models are."""
+
+    root: str                      # KITTI-layout root
+    sequences: list[str]           # evaluated sequences
+    ground_truth: dict[str, np.ndarray]
+    checkpoint: str
+    matches: str                   # folder of NN.npz match caches
+    synthetic: bool
+    out: pathlib.Path
+    work: pathlib.Path
+    progress: bool = True
+    models: dict = dataclasses.field(default_factory=dict)
+
+
+def parse_args(name: str, description: str, config: dict, argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog=f"experiments/{name}.py", description=description)
+    p.add_argument("--kitti", default=None, help="KITTI odometry root: run on real KITTI (needs --checkpoint)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint of `raumvo train` (default: train a small one "
+                                                      "on the synthetic world)")
+    p.add_argument("--seqs", nargs="+", default=None, help="sequences to evaluate (default: the config's)")
+    p.add_argument("--world", default=config.get("world", "cpu_small"), choices=sorted(WORLDS),
+                   help="synthetic world and training setting when no --kitti is given")
+    p.add_argument("--out", default=None, help=f"results folder (default results/{name})")
+    p.add_argument("--work", default=None, help="cache of the synthetic world and model (default results/_work)")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.kitti and not args.checkpoint:
+        p.error("--kitti needs --checkpoint (a model trained on KITTI by `raumvo train`)")
+    args.out = pathlib.Path(args.out or REPO / "results" / name)
+    args.work = pathlib.Path(args.work or REPO / "results" / "_work")
+    return args
+
+
+# ----------------------------------------------------------------------------- running
+
+def run_modes(setup: Setup, runs: dict[str, dict]) -> dict[str, dict[str, odometry.OdometryResult]]:
+    """Run odometry for every labelled setting over every sequence of ``setup``.
+
+    runs: ``{label: {"which": "raumvo" | "simple", **OdometrySettings fields}}``.
+    Trajectories go to ``setup.out / "trajectories" / label``. Returns {label: {seq: result}}.
+    """
+    from raumvo_jax import data
+    from raumvo_jax.features import load_match_cache
+
+    out: dict[str, dict[str, odometry.OdometryResult]] = {}
+    for label, spec in runs.items():
+        spec = dict(spec)
+        which = spec.pop("which", "raumvo")
+        settings = odometry.OdometrySettings(**spec)
+        model = load_model_cached(setup, which)
+        out[label] = {}
+        for name in setup.sequences:
+            seq = data.open_kitti_sequence(setup.root, name)
+            cache = None
+            if settings.mode in odometry.MODES_NEEDING_MATCHES:
+                cache = load_match_cache(os.path.join(setup.matches, f"{name}.npz"))
+            if setup.progress:
+                print(f"  {label}: sequence {name} ({settings.mode}, F2F start {settings.f2f_init})", flush=True)
+            res = odometry.run_sequence(seq, model, settings, match_cache=cache, progress=setup.progress)
+            odometry.save_result(setup.out / "trajectories" / label, res)
+            out[label][name] = res
+    return out
+
+
+def load_model_cached(setup: Setup, which: str):
+    if which not in setup.models:
+        from raumvo_jax.train import load_model
+
+        setup.models[which] = load_model(setup.checkpoint, which)
+    return setup.models[which]
+
+
+def score(setup: Setup, trajectories: dict[str, np.ndarray]) -> dict:
+    """``raumvo_jax.eval.evaluate`` (7-DoF alignment, the paper's) of {seq: T_w_cam}."""
+    from raumvo_jax.eval import evaluate
+
+    return evaluate({k: setup.ground_truth[k] for k in trajectories}, trajectories, align="7dof")
+
+
+def score_runs(setup: Setup, results: dict[str, dict[str, odometry.OdometryResult]]) -> dict[str, dict]:
+    return {label: score(setup, {k: r.T_w_cam for k, r in per_seq.items()}) for label, per_seq in results.items()}
+
+
+# ----------------------------------------------------------------------------- tables
+
+def columns_for(setup_or_sequences, evaluation: dict | None = None) -> list[str]:
+    """Sequence columns, then ``train_avg`` (when any of 00-08 is there) and ``total_avg``."""
+    seqs = setup_or_sequences.sequences if isinstance(setup_or_sequences, Setup) else list(setup_or_sequences)
+    cols = list(seqs)
+    if len(seqs) > 1:
+        if evaluation is None or evaluation.get("train_avg") is not None:
+            if any(s in paper_numbers.SEQUENCES[:9] for s in seqs):
+                cols.append("train_avg")
+        cols.append("total_avg")
+    return cols
+
+
+def rows_from_evaluation(method: str, evaluation: dict, columns, metrics=METRICS, source: str = "ours") -> list[dict]:
+    """Table rows of one method from an ``evaluate`` dict (one row per metric)."""
+    rows = []
+    for metric in metrics:
+        row = {"method": method, "metric": metric, "source": source}
+        for col in columns:
+            block = evaluation.get(col) if col in ("train_avg", "total_avg") else evaluation["sequences"].get(col)
+            row[col] = None if block is None else block.get(metric)
+        rows.append(row)
+    return rows
+
+
+def rows_from_paper(table: dict, methods: dict[str, str], columns, metrics=METRICS) -> list[dict]:
+    """Rows of published numbers: ``methods`` maps the table's key to the printed name.
+
+    ``columns`` are matched against the paper's (00-10 + averages, or 09-10); a column the
+    paper has not got is left empty.
+    """
+    rows = []
+    for key, printed in methods.items():
+        entry = table[key]
+        width = len(next(iter(entry.values())))
+        paper_cols = paper_numbers.MAIN_COLUMNS if width == len(paper_numbers.MAIN_COLUMNS) else paper_numbers.TEST_COLUMNS
+        for metric in metrics:
+            if metric not in entry:
+                continue
+            row = {"method": printed, "metric": metric, "source": "paper"}
+            for col in columns:
+                row[col] = entry[metric][paper_cols.index(col)] if col in paper_cols else None
+            rows.append(row)
+    return rows
+
+
+def _fmt(value) -> str:
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "-"
+    return f"{value:.3f}"
+
+
+def markdown_table(columns, rows) -> str:
+    header = ["method", "metric"] + [c.replace("_", " ") for c in columns]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join([" --- "] * len(header)) + "|"]
+    previous = None
+    for row in rows:
+        method = row["method"] + (" (paper)" if row["source"] == "paper" else "")
+        shown = method if method != previous else ""
+        previous = method
+        lines.append("| " + " | ".join([shown, METRIC_LABELS.get(row["metric"], row["metric"])]
+                                       + [_fmt(row.get(c)) for c in columns]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def csv_table(columns, rows) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["method", "source", "metric"] + list(columns))
+    for row in rows:
+        writer.writerow([row["method"], row["source"], row["metric"]]
+                        + ["" if row.get(c) is None else f"{row[c]:.6g}" for c in columns])
+    return buffer.getvalue()
+
+
+def paper_rows_for(setup: Setup, table: dict, methods: dict[str, str], metrics=METRICS):
+    """The published rows for an experiment: ``(inline_rows, block)``.
+
+    On KITTI the paper's numbers share our columns (same sequences): they come back as
+    ``inline_rows``. On the synthetic world they are not comparable: they come back as a
+    separate ``block = (paper_columns, rows)`` for :func:`write_table`.
+    """
+    if setup.synthetic:
+        width = len(next(iter(next(iter(table.values())).values())))
+        cols = paper_numbers.MAIN_COLUMNS if width == len(paper_numbers.MAIN_COLUMNS) else paper_numbers.TEST_COLUMNS
+        return [], (list(cols), rows_from_paper(table, methods, cols, metrics))
+    rows = rows_from_paper(table, methods, columns_for(setup), metrics)
+    # The paper's averages are over 00-08 and 00-10: beside ours only when we ran the same set.
+    same = {"train_avg": set(paper_numbers.SEQUENCES[:9]) <= set(setup.sequences),
+            "total_avg": set(paper_numbers.SEQUENCES) == set(setup.sequences)}
+    for row in rows:
+        for col, ok in same.items():
+            if col in row and not ok:
+                row[col] = None
+    return rows, None
+
+
+def write_table(out: pathlib.Path, stem: str, title: str, columns, rows, block=None, notes=()) -> list[str]:
+    """``out/stem.md`` and ``out/stem.csv``; ``block = (columns, rows)`` is shown after ours
+    under its own header (the paper's KITTI numbers beside a synthetic run)."""
+    out.mkdir(parents=True, exist_ok=True)
+    text = f"# {title}\n\n" + markdown_table(columns, rows)
+    all_rows, all_cols = list(rows), list(columns)
+    if block is not None:
+        block_cols, block_rows = block
+        text += "\nPublished in the paper (KITTI; not comparable with a synthetic run):\n\n"
+        text += markdown_table(block_cols, block_rows)
+        all_rows += list(block_rows)
+        all_cols += [c for c in block_cols if c not in all_cols]
+    for note in notes:
+        text += f"\n{note}\n"
+    md, cs = out / f"{stem}.md", out / f"{stem}.csv"
+    atomic_write_text(md, text)
+    atomic_write_text(cs, csv_table(all_cols, all_rows))
+    return [str(md), str(cs)]
+
+
+def write_json(out: pathlib.Path, stem: str, payload: dict) -> str:
+    path = out / f"{stem}.json"
+    atomic_write_text(path, json.dumps(payload, indent=2, default=_json_default) + "\n")
+    return str(path)
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(type(x).__name__)
+
+
+def report(name: str, paths, started: float) -> None:
+    print(f"{name}: done in {time.time() - started:.0f} s; results:")
+    for p in paths:
+        print(f"  {p}")
+
+
+def fallbacks(results: dict[str, dict[str, odometry.OdometryResult]]) -> dict:
+    """{label: {seq: {"rotation_source": {...}, "translation_source": {...}}}} for the JSON record."""
+    return {label: {name: res.counts for name, res in per_seq.items()} for label, per_seq in results.items()}
+
+
+# ----------------------------------------------------------------------------- inputs
+
+def prepare(args: argparse.Namespace, config: dict, kitti_sequences) -> Setup:
+    """Check and gather every input before work starts.
+
+    ``--kitti ROOT``: sequences (default ``kitti_sequences``), their ground truth
+    (``ROOT/poses/NN.txt``), match caches (``ROOT/matches/NN.npz``, needed by the F2F / PnP
+    modes) and ``--checkpoint``. Otherwise the synthetic world named by ``--world``:
+    rendered, matched and a small model trained once into ``--work`` (reused by later runs
+    and by the other scripts).
+    """
+    from raumvo_jax.eval import read_kitti_poses
+
+    progress = not args.no_progress
+    if args.kitti:
+        root = os.fspath(args.kitti)
+        seqs = list(args.seqs or kitti_sequences)
+        gt = {}
+        for name in seqs:
+            path = os.path.join(root, "poses", f"{name}.txt")
+            if not os.path.isfile(path):
+                raise FileNotFoundError(f"--kitti {root}: no ground truth {path} for sequence {name}")
+            gt[name] = read_kitti_poses(path)
+        return Setup(root=root, sequences=seqs, ground_truth=gt, checkpoint=os.fspath(args.checkpoint),
+                     matches=os.path.join(root, "matches"), synthetic=False, out=args.out, work=args.work,
+                     progress=progress)
+    world = WORLDS[args.world]
+    root, checkpoint = prepare_synthetic(args.work / args.world, world, progress=progress,
+                                         checkpoint=args.checkpoint)
+    seqs = list(args.seqs or world["world"]["sequences"][-world.get("test_count", 1):])
+    gt = {name: read_kitti_poses(os.path.join(root, "poses", f"{name}.txt")) for name in seqs}
+    return Setup(root=root, sequences=seqs, ground_truth=gt, checkpoint=checkpoint,
+                 matches=os.path.join(root, "matches"), synthetic=True, out=args.out, work=args.work,
+                 progress=progress)
+
+
+def plot_trajectories(setup: Setup, trajectories: dict[str, dict[str, np.ndarray]], stem: str) -> list[str]:
+    """One top-view PNG per sequence: ground truth and every labelled estimate, each
+    7-DoF aligned as it was scored (``eval.evaluate_sequence_detailed``)."""
+    from raumvo_jax.eval import evaluate_sequence_detailed
+    from raumvo_jax.eval import plot_trajectories as plot
+
+    setup.out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name in setup.sequences:
+        gt = setup.ground_truth[name]
+        estimates, reference = {}, None
+        for label, per_seq in trajectories.items():
+            if name not in per_seq:
+                continue
+            detail = evaluate_sequence_detailed(gt, per_seq[name], align="7dof")
+            estimates[label] = detail.T_w_pred
+            reference = detail.T_w_gt
+        if reference is None:
+            continue
+        title = f"sequence {name} ({'synthetic' if setup.synthetic else 'KITTI'}, 7-DoF aligned)"
+        paths.append(plot(reference, estimates, setup.out / f"{stem}_{name}.png", title=title))
+    return paths
