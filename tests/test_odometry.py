@@ -246,3 +246,24 @@ def test_diagnostics_round_trip_through_csv(tmp_path):
     np.testing.assert_array_equal(back.f2f_success, d.f2f_success)
     np.testing.assert_allclose(back.eigenvalue_ratio, d.eigenvalue_ratio)
     assert list(back.rotation_source) == list(d.rotation_source)
+
+
+def test_save_result_writes_kitti_tum_and_diagnostics_that_read_back(tmp_path):
+    from raumvo_jax.eval import read_kitti_poses, read_tum_poses
+
+    rng = np.random.default_rng(8)
+    T_w = _trajectory(rng, 6)
+    res = odometry.run_odometry("09", 6, _painted_frames(6, []), _IndexOracle(T_w),
+                                odometry.OdometrySettings(mode="pose_net", batch_size=2))
+    stamps = np.arange(6) * 0.1 + 3.0
+    paths = odometry.save_result(tmp_path / "out", res, timestamps=stamps)
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "09.diagnostics.csv", "09.summary.json", "09.tum", "09.txt"]
+    np.testing.assert_allclose(read_kitti_poses(paths["kitti"]), res.T_w_cam, atol=1e-15)
+    tum = read_tum_poses(paths["tum"])
+    np.testing.assert_allclose(tum.timestamps, stamps)
+    np.testing.assert_allclose(tum.poses, res.T_w_cam, atol=1e-12)
+    diag = odometry.load_diagnostics(paths["diagnostics"])
+    assert list(diag.rotation_source) == ["pose_net"] * 5
+    with pytest.raises(ValueError, match="timestamps"):
+        odometry.save_result(tmp_path / "out", res, timestamps=stamps[:3])
