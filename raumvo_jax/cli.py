@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("raumvo_jax.eval._cli", "KITTI odometry metrics (t_err, r_err, ATE, RPE), tables and plots of predicted trajectories"),
     "match": ("raumvo_jax.features._cli", "match consecutive frames of KITTI-layout sequences into a match cache"),
     "synth": ("raumvo_jax.data._cli", "render a synthetic KITTI-like dataset (images, depth, poses) in the KITTI layout"),
+    "odometry": ("raumvo_jax._odometry_cli", "run a checkpoint over sequences: trajectories (KITTI + TUM) and diagnostics"),
 }
 
 
