@@ -56,10 +56,7 @@ def _open_sources(args):
             raise UserError("--images needs --intrinsics FX FY CX CY (pixels of those images)")
         if args.seqs is not None:
             raise UserError("--seqs belongs to --data; --images reads one folder")
-        from raumvo_jax.geometry import camera
-
-        K = camera.intrinsics_matrix(*args.intrinsics)
-        seq = data.open_image_folder(args.images, K, stride=args.stride)
+        seq = data.open_image_folder(args.images, tuple(args.intrinsics), stride=args.stride, min_frames=2)
         odometry.check_sequence_for_odometry(seq)
         cache = os.path.join(args.matches or args.images, "matches.npz" if args.matches is None else f"{seq.name}.npz")
         return [(seq, cache)]

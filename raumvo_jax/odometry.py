@@ -54,7 +54,7 @@ __all__ = [
     "OdometryResult",
     "check_mode",
     "pad_matches",
-    "rescale_pixels",
+    "network_frame",
     "select_motion",
     "chain",
     "substitute_ground_truth",
@@ -248,37 +248,29 @@ class OdometryResult:
 
 # ----------------------------------------------------------------------------- pure pieces
 
-def rescale_pixels(pixels: np.ndarray, from_size: SequenceABC[int], to_size: SequenceABC[int]) -> np.ndarray:
-    """Pixel coordinates (..., 2) of an image resized from ``from_size`` to ``to_size`` (W, H).
-
-    Pixel centres at integers (``geometry.camera``): ``u' = (u + 0.5) W'/W - 0.5``, the map
-    ``camera.resize_intrinsics`` applies to the principal point.
-    """
-    (w0, h0), (w1, h1) = from_size, to_size
-    scale = np.asarray([w1 / w0, h1 / h0], dtype=np.float64)
-    out = (np.asarray(pixels, np.float64) + 0.5) * scale - 0.5
-    return out.astype(np.asarray(pixels).dtype if np.issubdtype(np.asarray(pixels).dtype, np.floating) else np.float32)
-
-
-def pad_matches(matches_list, max_matches: int, confidence_threshold: float = 0.9):
+def pad_matches(matches_list, max_matches: int, confidence_threshold: float = 0.9, source_size=None,
+                target_size=None):
     """Stack per-pair matches into fixed-size arrays for a batched solve.
 
-    matches_list: P ``Matches`` (keypoints_a/b (N_p, 2), confidence (N_p,)). Keeps the
-    ``max_matches`` most confident of each pair. Returns keypoints_a, keypoints_b
-    (P, max_matches, 2) float32, weights (P, max_matches) float32 (1 for a kept match at or
-    above the threshold, 0 for padding and the rest) and matches_used (P,) int64.
+    matches_list: P ``Matches`` in pixels of ``source_size`` (W, H), returned in pixels of
+    ``target_size`` (both None: no rescaling). Keeps the ``max_matches`` most confident of
+    each pair (``raumvo_jax.data.prepare_matches``, the training loader's rule). Returns
+    keypoints_a, keypoints_b (P, max_matches, 2) float32, weights (P, max_matches) float32
+    (1 for a kept match above the threshold, 0 for padding and the rest) and matches_used
+    (P,) int64 (the weights' sums).
     """
+    from raumvo_jax.data import prepare_matches
+
+    if (source_size is None) != (target_size is None):
+        raise ValueError("pad_matches: give both 'source_size' and 'target_size' or neither")
+    size = (1, 1) if source_size is None else None
     num = len(matches_list)
     kp_a = np.zeros((num, max_matches, 2), np.float32)
     kp_b = np.zeros((num, max_matches, 2), np.float32)
     weights = np.zeros((num, max_matches), np.float32)
     for p, m in enumerate(matches_list):
-        conf = np.asarray(m.confidence, np.float32)
-        keep = np.argsort(-conf, kind="stable")[:max_matches]
-        n = keep.shape[0]
-        kp_a[p, :n] = np.asarray(m.keypoints_a, np.float32)[keep]
-        kp_b[p, :n] = np.asarray(m.keypoints_b, np.float32)[keep]
-        weights[p, :n] = (conf[keep] >= confidence_threshold).astype(np.float32)
+        kp_a[p], kp_b[p], weights[p], n = prepare_matches(m, size or source_size, size or target_size, max_matches,
+                                                          confidence_threshold)
         # Padding repeats a real keypoint (weight 0) so that bearings stay finite and distinct.
         if 0 < n < max_matches:
             kp_a[p, n:] = kp_a[p, 0]
@@ -455,7 +447,7 @@ def _solve_f2f_constant(solver, kp_a, kp_b, weights, K, R_pose_net, ok_matches, 
 def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
                  predict_pose: Callable[[np.ndarray, np.ndarray], Any],
                  settings: OdometrySettings = OdometrySettings(), *, K=None,
-                 pair_matches: Callable[[int], Any] | None = None,
+                 pair_matches: Callable[[int], Any] | None = None, match_size=None,
                  predict_depth: Callable[[np.ndarray], Any] | None = None,
                  f2f_solver: Callable | None = None, pnp_solver: Callable | None = None,
                  scale_aligner: Callable | None = None, essential_solver: Callable | None = None,
@@ -465,7 +457,8 @@ def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
     name: sequence name. num_frames: N >= 2. frame(i) -> (H, W, 3) float32 [0, 1] at the
     network size. predict_pose(images_a, images_b) -> (B, 6). K: (3, 3) intrinsics at the
     network size (needed with matches). pair_matches(i) -> ``Matches`` between frames i and
-    i + 1 in pixels of the network size. predict_depth(images (B, H, W, 3)) -> (B, H, W, 1)
+    i + 1, in pixels of ``match_size`` (W, H) when given (rescaled to the frames' size), else
+    of the network size. predict_depth(images (B, H, W, 3)) -> (B, H, W, 1)
     metres (modes in ``MODES_NEEDING_DEPTH``).
 
     The estimators are injectable (tests, other back ends); by default they are the
@@ -501,7 +494,12 @@ def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
         t0 = time.perf_counter()
         matches = [pair_matches(p) for p in _progress(range(num_pairs), num_pairs, "matches", progress)]
         timings["matching"] = time.perf_counter() - t0
-        kp_a, kp_b, weights, used = pad_matches(matches, settings.max_matches, settings.confidence_threshold)
+        net_size = None
+        if match_size is not None:
+            probe = np.asarray(frame(0))
+            net_size = (probe.shape[1], probe.shape[0])
+        kp_a, kp_b, weights, used = pad_matches(matches, settings.max_matches, settings.confidence_threshold,
+                                                match_size, net_size)
         diag.matches_used[:] = used
         enough = used >= settings.min_matches
         K = np.asarray(K, np.float64)
@@ -634,18 +632,15 @@ def save_result(out_dir: str | os.PathLike, result: OdometryResult, timestamps=N
 def network_frame(image, image_size: SequenceABC[int]) -> np.ndarray:
     """(H0, W0, 3) uint8 RGB -> (H, W, 3) float32 in [0, 1] at ``image_size = (W, H)``.
 
-    Area interpolation when shrinking (as the training loader sees frames), linear when
-    enlarging; pixel centres at integers, the map ``camera.resize_intrinsics`` assumes.
+    Resized as the training loader does (``raumvo_jax.data.resize_image``: area averaging when
+    shrinking), so the network sees frames at inference as it saw them in training.
     """
-    import cv2
+    from raumvo_jax.data import resize_image
 
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"odometry: expected an (H, W, 3) RGB frame, got shape {image.shape}")
-    w, h = int(image_size[0]), int(image_size[1])
-    if (image.shape[1], image.shape[0]) != (w, h):
-        shrink = image.shape[1] >= w and image.shape[0] >= h
-        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    image = resize_image(image, (int(image_size[0]), int(image_size[1])))
     if image.dtype == np.uint8:
         return image.astype(np.float32) / np.float32(255.0)
     return np.clip(image.astype(np.float32), 0.0, 1.0)
@@ -715,17 +710,13 @@ def run_sequence(sequence, model, settings: OdometrySettings = OdometrySettings(
             frames[i] = network_frame(sequence.image(i), size)
         return frames[i]
 
-    pair_matches = None
+    pair_matches, match_size = None, None
     if mode in MODES_NEEDING_MATCHES:
-        from raumvo_jax.features import Matches
-
         if match_cache is not None:
-            cache_size = tuple(int(v) for v in match_cache.image_size)
+            match_size = tuple(int(v) for v in match_cache.image_size)
 
             def pair_matches(p: int):
-                m = match_cache.pair(p * int(frame_stride))  # cache pairs are indexed by original frame
-                return Matches(rescale_pixels(m.keypoints_a, cache_size, size),
-                               rescale_pixels(m.keypoints_b, cache_size, size), m.confidence)
+                return match_cache.pair(p * int(frame_stride))  # cache pairs are indexed by original frame
         else:
             from raumvo_jax.features import match_pair
 
@@ -735,4 +726,5 @@ def run_sequence(sequence, model, settings: OdometrySettings = OdometrySettings(
 
     predict_depth = getattr(model, "predict_depth", None) if mode in MODES_NEEDING_DEPTH else None
     return run_odometry(sequence.name, sequence.num_frames, frame, model.predict_pose, settings, K=K_net,
-                        pair_matches=pair_matches, predict_depth=predict_depth, progress=progress, **estimators)
+                        pair_matches=pair_matches, match_size=match_size, predict_depth=predict_depth,
+                        progress=progress, **estimators)

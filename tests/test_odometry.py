@@ -78,14 +78,16 @@ def test_pad_matches_keeps_the_most_confident_and_weights_by_threshold():
     np.testing.assert_array_equal(used, [3, 0])
 
 
-def test_rescale_pixels_agrees_with_resized_intrinsics():
+def test_pad_matches_rescales_as_the_intrinsics_are_resized():
     rng = np.random.default_rng(3)
     K = camera.intrinsics_matrix(718.0, 718.0, 607.0, 185.0)
     points = np.concatenate([rng.uniform(-5, 5, (20, 2)), rng.uniform(4, 40, (20, 1))], axis=1)
     pix, _ = camera.project(points[None], K[None])
     K_small = camera.resize_intrinsics(K, (1241, 376), (640, 192))
     pix_small, _ = camera.project(points[None], K_small[None])
-    np.testing.assert_allclose(odometry.rescale_pixels(pix[0], (1241, 376), (640, 192)), pix_small[0], atol=1e-9)
+    m = Matches(pix[0].astype(np.float32), pix[0].astype(np.float32), np.ones(20, np.float32))
+    kp_a, _, _, _ = odometry.pad_matches([m], 20, 0.9, (1241, 376), (640, 192))
+    np.testing.assert_allclose(np.sort(kp_a[0], axis=0), np.sort(pix_small[0], axis=0), atol=1e-3)
 
 
 def test_settings_reject_unknown_modes_and_bad_numbers():
