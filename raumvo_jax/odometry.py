@@ -61,6 +61,7 @@ __all__ = [
     "predict_pose_vectors",
     "run_odometry",
     "run_sequence",
+    "streaming_matcher",
     "save_result",
     "load_diagnostics",
     "atomic_write_text",
@@ -671,6 +672,31 @@ def check_sequence_for_odometry(sequence, image_size=None) -> None:
             f"{w}x{h} image: the intrinsics do not belong to this image size")
 
 
+def streaming_matcher(matcher, image: Callable[[int], np.ndarray]) -> Callable[[int], Any]:
+    """``pair_matches(p)`` for consecutive pairs that detects each frame once.
+
+    matcher: a name of ``raumvo_jax.features.MATCHER_NAMES`` or a ``Matcher``; image(i) ->
+    the frame to detect in (any image ``Matcher.detect`` accepts). Features of frame p + 1
+    are kept for pair p + 1, as the match cache builder does.
+    """
+    from raumvo_jax.features import get_matcher
+
+    m = get_matcher(matcher) if isinstance(matcher, str) else matcher
+    features: dict[int, Any] = {}
+
+    def feats(i: int):
+        if i not in features:
+            for j in [j for j in features if j < i - 1]:
+                del features[j]
+            features[i] = m.detect(image(i), name=f"frame {i}")
+        return features[i]
+
+    def pair_matches(p: int):
+        return m.match(feats(p), feats(p + 1))
+
+    return pair_matches
+
+
 def run_sequence(sequence, model, settings: OdometrySettings = OdometrySettings(), *, match_cache=None,
                  matcher=None, frame_stride: int = 1, progress: bool = True, data_root: str | None = None,
                  **estimators) -> OdometryResult:
@@ -718,11 +744,10 @@ def run_sequence(sequence, model, settings: OdometrySettings = OdometrySettings(
             def pair_matches(p: int):
                 return match_cache.pair(p * int(frame_stride))  # cache pairs are indexed by original frame
         else:
-            from raumvo_jax.features import match_pair
+            def image_u8(i: int) -> np.ndarray:
+                return np.clip(np.rint(frame(i) * 255.0), 0, 255).astype(np.uint8)
 
-            def pair_matches(p: int):
-                to_u8 = lambda x: np.clip(np.rint(x * 255.0), 0, 255).astype(np.uint8)  # noqa: E731
-                return match_pair(to_u8(frame(p)), to_u8(frame(p + 1)), matcher)
+            pair_matches = streaming_matcher(matcher, image_u8)
 
     predict_depth = getattr(model, "predict_depth", None) if mode in MODES_NEEDING_DEPTH else None
     return run_odometry(sequence.name, sequence.num_frames, frame, model.predict_pose, settings, K=K_net,
