@@ -22,9 +22,9 @@ from raumvo_jax.cli import UserError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="checkpoint folder written by `raumvo train`")
-    parser.add_argument("--which", default=None,
-                        help="which model of the checkpoint: 'raumvo' (phase 2) or 'simple' (phase 1, "
-                             "Simple-Mono-VO); default: 'simple' for --mode pose_net, else 'raumvo'")
+    parser.add_argument("--which", default=None, choices=("raumvo", "simple_mono_vo", "latest"),
+                        help="which checkpoint of the run: 'raumvo' (best of phase 2), 'simple_mono_vo' (best of "
+                             "phase 1) or 'latest'; default: simple_mono_vo for --mode pose_net, else raumvo")
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", help="KITTI-layout root (ROOT/sequences/NN, ROOT/poses/NN.txt)")
     src.add_argument("--images", help="a folder of images of one camera, in name order")
@@ -91,11 +91,14 @@ def run(args) -> int:
 
     from raumvo_jax.train import load_model
 
-    which = args.which or ("simple" if args.mode == "pose_net" else "raumvo")
+    which = args.which or ("simple_mono_vo" if args.mode == "pose_net" else "raumvo")
     try:
         model = load_model(args.checkpoint, which)
-    except (FileNotFoundError, ValueError, KeyError) as exc:
-        raise UserError(f"--checkpoint {args.checkpoint}: {exc}") from None
+    except Exception as exc:  # orbax / flax errors of a foreign or damaged folder are not ValueErrors
+        if os.environ.get("RAUMVO_DEBUG"):
+            raise
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(f"--checkpoint {args.checkpoint}: not a usable `raumvo train` run ({first})") from None
     if args.mode in odometry.MODES_NEEDING_DEPTH and getattr(model, "predict_depth", None) is None:
         raise UserError(f"--checkpoint {args.checkpoint}: has no depth network, which --mode {args.mode} needs")
 

@@ -383,8 +383,11 @@ def predict_pose_vectors(frame: Callable[[int], np.ndarray], num_frames: int,
 
 # ----------------------------------------------------------------------------- the modes
 
-def _default_f2f_solver():
-    """A jitted ``(kp_a, kp_b, weights, K, R_init) -> dict`` over the F2F solve (batched)."""
+def _default_f2f_solver(max_steps: int = 50, min_matches: int = 8):
+    """A jitted ``(kp_a, kp_b, weights, K, R_init) -> dict`` over the F2F solve (batched).
+
+    Inference only: ``adjoint="stop"`` (nothing is differentiated).
+    """
     import jax
 
     from raumvo_jax.f2f import bearings_from_matches, solve_f2f
@@ -393,13 +396,15 @@ def _default_f2f_solver():
     def solve(keypoints_a, keypoints_b, weights, K, R_init):
         f_a = bearings_from_matches(keypoints_a, K)
         f_b = bearings_from_matches(keypoints_b, K)
-        res = solve_f2f(f_a, f_b, R_init, weights)
+        res = solve_f2f(f_a, f_b, R_init, weights, adjoint="stop", max_steps=max_steps, min_matches=min_matches)
         return {
             "rotation": res.rotation,
             "translation": res.translation,
             "eigenvalue_ratio": res.eigenvalue_ratio,
             "num_steps": res.num_steps,
             "success": res.success,
+            "rotation_valid": res.rotation_valid,
+            "translation_valid": res.translation_valid,
         }
 
     return solve
@@ -420,11 +425,11 @@ def _solve_f2f_pairs(solver, kp_a, kp_b, weights, K, R_init, batch_size, progres
     return {k: np.concatenate(v, axis=0) for k, v in parts.items()}
 
 
-def _solve_f2f_constant(solver, kp_a, kp_b, weights, K, R_pose_net, ok_matches, progress):
-    """Constant-motion start: each pair starts from the previous pair's final rotation.
+def _solve_f2f_constant(solver, kp_a, kp_b, weights, K, ok_matches, progress):
+    """Constant-motion start: each pair starts from the previous pair's F2F rotation.
 
-    Sequential by nature (batch 1). Pair 0 starts from the identity; where a solve fails
-    the pair's final rotation is the pose network's, and the next pair starts from that.
+    Sequential by nature (batch 1). Pair 0, and a pair after a failed solve, starts from the
+    identity. (The pair's own fallback, if it fails, is still the pose network's rotation.)
     """
     num = kp_a.shape[0]
     K_1 = np.asarray(K, np.float32)[None]
@@ -440,8 +445,11 @@ def _solve_f2f_constant(solver, kp_a, kp_b, weights, K, R_pose_net, ok_matches, 
         out = {k: np.asarray(v) for k, v in out.items()}
         for key, value in out.items():
             parts.setdefault(key, []).append(value)
-        good = bool(out["success"][0]) and bool(ok_matches[p]) and np.all(np.isfinite(out["rotation"][0]))
-        previous = (out["rotation"][0] if good else np.asarray(R_pose_net[p])).astype(np.float32)
+        valid = out.get("rotation_valid", out["success"])
+        good = bool(valid[0]) and bool(ok_matches[p]) and np.all(np.isfinite(out["rotation"][0]))
+        # The constant-motion model knows no pose network: after a failure it restarts from
+        # the identity (as ``f2f.solve_f2f_sequence``).
+        previous = out["rotation"][0].astype(np.float32) if good else np.eye(3, dtype=np.float32)
     return {k: np.concatenate(v, axis=0) for k, v in parts.items()}
 
 
@@ -506,19 +514,23 @@ def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
         K = np.asarray(K, np.float64)
 
         if mode in MODES_USING_F2F:
-            solver = f2f_solver or _default_f2f_solver()
+            solver = f2f_solver or _default_f2f_solver(min_matches=settings.min_matches)
             t0 = time.perf_counter()
             if settings.f2f_init == "constant":
-                f2f = _solve_f2f_constant(solver, kp_a, kp_b, weights, K, R_pn, enough, progress)
+                f2f = _solve_f2f_constant(solver, kp_a, kp_b, weights, K, enough, progress)
             else:
                 R_init = R_pn if settings.f2f_init == "pose_net" else np.broadcast_to(np.eye(3), R_pn.shape)
                 f2f = _solve_f2f_pairs(solver, kp_a, kp_b, weights, K, R_init, settings.batch_size, progress)
             timings["f2f"] = time.perf_counter() - t0
+            # A pair without translation (the car stopped) has a valid rotation but no epipole:
+            # F2F's strict ``success`` is recorded, the rotation is used wherever it is valid.
             success = np.asarray(f2f["success"], bool) & enough
+            rotation_ok = np.asarray(f2f.get("rotation_valid", f2f["success"]), bool) & enough
+            translation_ok = np.asarray(f2f.get("translation_valid", f2f["success"]), bool) & enough
             diag.f2f_success[:] = success
             diag.eigenvalue_ratio[:] = np.asarray(f2f["eigenvalue_ratio"], np.float64)
             diag.f2f_steps[:] = np.asarray(f2f["num_steps"], np.int64)
-            R_other, R_ok = np.asarray(f2f["rotation"], np.float64), success
+            R_other, R_ok = np.asarray(f2f["rotation"], np.float64), rotation_ok
             f2f_translation = np.asarray(f2f["translation"], np.float64)
 
         if mode in MODES_NEEDING_DEPTH:
@@ -558,7 +570,7 @@ def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
                     else:
                         R_use = R_other[p] if R_ok[p] else R_pn[p]
                         if settings.scale_source == "f2f":
-                            direction = f2f_translation[p] if R_ok[p] else None
+                            direction = f2f_translation[p] if translation_ok[p] else None
                         else:
                             est = essential_solver(a, b, K)
                             direction = None if est is None else np.asarray(est[1], np.float64)

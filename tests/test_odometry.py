@@ -203,9 +203,11 @@ def test_raumvo_mode_starts_f2f_as_asked_and_falls_back_where_it_fails(init):
         np.testing.assert_allclose(inits, T_pn[:, :3, :3], atol=1e-6)
     elif init == "identity":
         np.testing.assert_array_equal(inits, np.broadcast_to(np.eye(3), (6, 3, 3)))
-    else:  # constant motion: the previous pair's final rotation, identity for the first
+    else:  # constant motion: the previous pair's F2F rotation; identity first and after a failure
         np.testing.assert_array_equal(inits[0], np.eye(3))
-        np.testing.assert_allclose(inits[1:], res.T_rel[:-1, :3, :3], atol=1e-6)
+        np.testing.assert_array_equal(inits[3], np.eye(3))  # pair 2 failed
+        for p in (1, 2, 4, 5):
+            np.testing.assert_allclose(inits[p], R_f2f[p - 1], atol=1e-6)
     np.testing.assert_array_equal(res.diagnostics.matches_used, 10)
 
 
