@@ -42,14 +42,19 @@ METRICS = paper_numbers.METRICS
 METRIC_LABELS = paper_numbers.METRIC_LABELS
 
 # The synthetic world and model the scripts share when no --kitti is given. "smoke" is the
-# seconds-long setting of the tests; "cpu_small" gives numbers worth reading on a laptop.
+# seconds-long setting of the tests; "cpu_small" gives numbers worth reading on a laptop
+# (about an hour: rendering, matching and training once, cached under --work).
 WORLDS = {
-    "smoke": {"world": {"sequences": ["00", "01"], "frames": 8, "image_size": [64, 32], "seed": 0},
-              "train_config": "smoke", "train_overrides": [], "matcher": "sift"},
-    "cpu_small": {"world": {"sequences": ["00", "01", "02", "03"], "frames": 120, "image_size": [384, 128],
-                            "seed": 0},
-                  "train_config": "cpu_small", "train_overrides": [], "matcher": "sift"},
+    "smoke": {"train": [0], "test": [9], "frames": 8, "image_size": (64, 32), "seed": 0, "matcher": "sift",
+              "train_config": "smoke", "train_overrides": []},
+    "cpu_small": {"train": [0, 1, 2], "test": [9], "frames": 250, "image_size": (192, 64), "seed": 0,
+                  "matcher": "sift", "train_config": "cpu_small", "train_overrides": []},
 }
+
+
+def config_path(name: str) -> pathlib.Path:
+    """``experiments/configs/NAME.py`` (the training configs, ``get_config() -> dict``)."""
+    return HERE / "configs" / f"{name}.py"
 
 
 @dataclasses.dataclass
@@ -66,6 +71,8 @@ class Setup:
     work: pathlib.Path
     progress: bool = True
     models: dict = dataclasses.field(default_factory=dict)
+    image_size: tuple = (640, 192)
+    train_sequences: list = dataclasses.field(default_factory=list)
 
 
 def parse_args(name: str, description: str, config: dict, argv=None) -> argparse.Namespace:
@@ -80,7 +87,7 @@ def parse_args(name: str, description: str, config: dict, argv=None) -> argparse
     p.add_argument("--work", default=None, help="cache of the synthetic world and model (default results/_work)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    if args.kitti and not args.checkpoint:
+    if args.kitti and not args.checkpoint and config.get("needs_checkpoint", True):
         p.error("--kitti needs --checkpoint (a model trained on KITTI by `raumvo train`)")
     args.out = pathlib.Path(args.out or REPO / "results" / name)
     args.work = pathlib.Path(args.work or REPO / "results" / "_work")
@@ -89,10 +96,11 @@ def parse_args(name: str, description: str, config: dict, argv=None) -> argparse
 
 # ----------------------------------------------------------------------------- running
 
-def run_modes(setup: Setup, runs: dict[str, dict]) -> dict[str, dict[str, odometry.OdometryResult]]:
+def run_modes(setup: Setup, runs: dict[str, dict], model=None) -> dict[str, dict[str, odometry.OdometryResult]]:
     """Run odometry for every labelled setting over every sequence of ``setup``.
 
-    runs: ``{label: {"which": "raumvo" | "simple", **OdometrySettings fields}}``.
+    runs: ``{label: {"which": "raumvo" | "simple_mono_vo", **OdometrySettings fields}}``;
+    ``model`` (a ``raumvo_jax.train.Model``) replaces the checkpoint's when given.
     Trajectories go to ``setup.out / "trajectories" / label``. Returns {label: {seq: result}}.
     """
     from raumvo_jax import data
@@ -103,7 +111,7 @@ def run_modes(setup: Setup, runs: dict[str, dict]) -> dict[str, dict[str, odomet
         spec = dict(spec)
         which = spec.pop("which", "raumvo")
         settings = odometry.OdometrySettings(**spec)
-        model = load_model_cached(setup, which)
+        run_model = model if model is not None else load_model_cached(setup, which)
         out[label] = {}
         for name in setup.sequences:
             seq = data.open_kitti_sequence(setup.root, name)
@@ -112,7 +120,7 @@ def run_modes(setup: Setup, runs: dict[str, dict]) -> dict[str, dict[str, odomet
                 cache = load_match_cache(os.path.join(setup.matches, f"{name}.npz"))
             if setup.progress:
                 print(f"  {label}: sequence {name} ({settings.mode}, F2F start {settings.f2f_init})", flush=True)
-            res = odometry.run_sequence(seq, model, settings, match_cache=cache, progress=setup.progress)
+            res = odometry.run_sequence(seq, run_model, settings, match_cache=cache, progress=setup.progress)
             odometry.save_result(setup.out / "trajectories" / label, res)
             out[label][name] = res
     return out
@@ -282,7 +290,7 @@ def fallbacks(results: dict[str, dict[str, odometry.OdometryResult]]) -> dict:
 
 # ----------------------------------------------------------------------------- inputs
 
-def prepare(args: argparse.Namespace, config: dict, kitti_sequences) -> Setup:
+def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkpoint: bool = True) -> Setup:
     """Check and gather every input before work starts.
 
     ``--kitti ROOT``: sequences (default ``kitti_sequences``), their ground truth
@@ -303,23 +311,75 @@ def prepare(args: argparse.Namespace, config: dict, kitti_sequences) -> Setup:
             if not os.path.isfile(path):
                 raise FileNotFoundError(f"--kitti {root}: no ground truth {path} for sequence {name}")
             gt[name] = read_kitti_poses(path)
-        return Setup(root=root, sequences=seqs, ground_truth=gt, checkpoint=os.fspath(args.checkpoint),
+        return Setup(root=root, sequences=seqs, ground_truth=gt,
+                     checkpoint=None if args.checkpoint is None else os.fspath(args.checkpoint),
                      matches=os.path.join(root, "matches"), synthetic=False, out=args.out, work=args.work,
-                     progress=progress)
+                     progress=progress, train_sequences=list(paper_numbers.SEQUENCES[:9]))
     world = WORLDS[args.world]
     root, checkpoint = prepare_synthetic(args.work / args.world, world, progress=progress,
-                                         checkpoint=args.checkpoint)
-    seqs = list(args.seqs or world["world"]["sequences"][-world.get("test_count", 1):])
+                                         checkpoint=args.checkpoint, need_checkpoint=need_checkpoint)
+    seqs = list(args.seqs or [f"{i:02d}" for i in world["test"]])
     gt = {name: read_kitti_poses(os.path.join(root, "poses", f"{name}.txt")) for name in seqs}
     return Setup(root=root, sequences=seqs, ground_truth=gt, checkpoint=checkpoint,
                  matches=os.path.join(root, "matches"), synthetic=True, out=args.out, work=args.work,
-                 progress=progress)
+                 progress=progress, image_size=tuple(world["image_size"]),
+                 train_sequences=[f"{i:02d}" for i in world["train"]])
+
+
+def prepare_synthetic(work: pathlib.Path, world: dict, *, progress: bool = True, checkpoint=None,
+                      need_checkpoint: bool = True) -> tuple[str, str | None]:
+    """Render, match and (unless ``checkpoint`` is given) train once; reused from ``work``."""
+    from raumvo_jax.demo import match_world, prepare_world, train_small
+
+    root = work / "world"
+    prepare_world(root, world["train"], world["test"], world["frames"], world["image_size"], world["seed"],
+                  progress=progress)
+    names = [f"{i:02d}" for i in list(world["train"]) + list(world["test"])]
+    match_world(root, names, world["image_size"], world["matcher"], progress=progress)
+    if checkpoint is None and need_checkpoint:
+        checkpoint = work / "checkpoint"
+        train_small(root, checkpoint, [f"{i:02d}" for i in world["train"]], config_path(world["train_config"]),
+                    overrides=world["train_overrides"], image_size=world["image_size"], progress=progress)
+    return str(root), None if checkpoint is None else str(checkpoint)
+
+
+def image_size(setup: "Setup") -> tuple[int, int]:
+    """The network input size (W, H) the experiment trains at."""
+    return tuple(setup.image_size)
+
+
+def training_batches(setup: "Setup", train_config: dict, count: int, seed: int) -> list[dict]:
+    """``count`` training batches of the setup's training sequences, deterministic in ``seed``
+    (the data loader's randomness is a function of seed, epoch and sample): the same list
+    for every run of an ablation."""
+    from raumvo_jax import data
+    from raumvo_jax.features import load_match_cache
+
+    names = setup.train_sequences or setup.sequences
+    seqs = [data.open_kitti_sequence(setup.root, n) for n in names]
+    caches = [load_match_cache(os.path.join(setup.matches, f"{n}.npz")) for n in names]
+    d, t = train_config["data"], train_config["train"]
+    batch_size = int(t["batch_size"])
+    loader = data.TripletLoader(seqs, batch_size=batch_size, image_size=tuple(d["image_size"]),
+                                samples_per_epoch=max(batch_size, count * batch_size), seed=seed,
+                                augment=bool(d["augment"]), flip=bool(d["flip"]), matches=caches,
+                                max_matches=int(d["max_matches"]), confidence_threshold=float(d["match_threshold"]),
+                                num_workers=1)
+    out = []
+    with loader:
+        for batch in loader.epoch():
+            out.append(batch)
+            if len(out) == count:
+                break
+    return out
 
 
 def plot_trajectories(setup: Setup, trajectories: dict[str, dict[str, np.ndarray]], stem: str) -> list[str]:
     """One top-view PNG per sequence: ground truth and every labelled estimate, each
     7-DoF aligned as it was scored (``eval.evaluate_sequence_detailed``)."""
-    from raumvo_jax.eval import evaluate_sequence_detailed
+    import warnings
+
+    from raumvo_jax.eval import EvaluationNotice, evaluate_sequence_detailed
     from raumvo_jax.eval import plot_trajectories as plot
 
     setup.out.mkdir(parents=True, exist_ok=True)
@@ -330,7 +390,9 @@ def plot_trajectories(setup: Setup, trajectories: dict[str, dict[str, np.ndarray
         for label, per_seq in trajectories.items():
             if name not in per_seq:
                 continue
-            detail = evaluate_sequence_detailed(gt, per_seq[name], align="7dof")
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", EvaluationNotice)  # already said once when scored
+                detail = evaluate_sequence_detailed(gt, per_seq[name], align="7dof")
             estimates[label] = detail.T_w_pred
             reference = detail.T_w_gt
         if reference is None:

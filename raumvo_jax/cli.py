@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "match": ("raumvo_jax.features._cli", "match consecutive frames of KITTI-layout sequences into a match cache"),
     "synth": ("raumvo_jax.data._cli", "render a synthetic KITTI-like dataset (images, depth, poses) in the KITTI layout"),
     "odometry": ("raumvo_jax._odometry_cli", "run a checkpoint over sequences: trajectories (KITTI + TUM) and diagnostics"),
+    "demo": ("raumvo_jax.demo", "the whole pipeline on a small synthetic world in minutes: table and plot"),
 }
 
 

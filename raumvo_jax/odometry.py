@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import io
 import json
 import os
@@ -383,6 +384,7 @@ def predict_pose_vectors(frame: Callable[[int], np.ndarray], num_frames: int,
 
 # ----------------------------------------------------------------------------- the modes
 
+@functools.lru_cache(maxsize=8)
 def _default_f2f_solver(max_steps: int = 50, min_matches: int = 8):
     """A jitted ``(kp_a, kp_b, weights, K, R_init) -> dict`` over the F2F solve (batched).
 

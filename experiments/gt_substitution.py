@@ -1,0 +1,58 @@
+"""The paper's table "gt test": Simple-Mono-VO with the ground-truth rotation or translation put in.
+
+Each pair's pose-network motion keeps its translation and takes the ground truth's rotation
+(or the reverse); the chained trajectories show where the larger margin lies.
+
+    python experiments/gt_substitution.py
+    python experiments/gt_substitution.py --kitti ROOT --checkpoint runs/paper
+"""
+
+from __future__ import annotations
+
+import time
+
+import _common
+import paper_numbers
+
+from raumvo_jax import odometry
+from raumvo_jax.geometry import se3
+
+CONFIG = {
+    "world": "cpu_small",
+    "kitti_sequences": ["09", "10"],
+    "run": {"which": "simple_mono_vo", "mode": "pose_net"},
+    "rows": {"Simple-Mono-VO": None, "Ground-truth translation": "translation", "Ground-truth rotation": "rotation"},
+}
+
+
+def main(argv=None, config=CONFIG) -> dict:
+    started = time.time()
+    args = _common.parse_args("gt_substitution", __doc__.splitlines()[0], config, argv)
+    setup = _common.prepare(args, config, kitti_sequences=config["kitti_sequences"])
+    results = _common.run_modes(setup, {"Simple-Mono-VO": config["run"]})["Simple-Mono-VO"]
+    trajectories = {}
+    for label, part in config["rows"].items():
+        trajectories[label] = {}
+        for name, res in results.items():
+            if part is None:
+                trajectories[label][name] = res.T_w_cam
+                continue
+            gt = setup.ground_truth[name]
+            T_rel_gt = se3.relative_consecutive(gt[: res.T_w_cam.shape[0]])
+            trajectories[label][name] = odometry.chain(odometry.substitute_ground_truth(res.T_rel, T_rel_gt, part))
+    scores = {label: _common.score(setup, tr) for label, tr in trajectories.items()}
+    columns = _common.columns_for(setup)
+    rows = [r for label in config["rows"] for r in _common.rows_from_evaluation(label, scores[label], columns)]
+    printed = {"Simple-Mono-VO": "Simple-Mono-VO", "Ground-truth translation": "Ground-truth translation",
+               "Ground-truth rotation": "Ground-truth rotation"}
+    inline, block = _common.paper_rows_for(setup, paper_numbers.TABLE_GT_TEST, printed)
+    paths = _common.write_table(setup.out, "gt_substitution", "Ground truth substituted into Simple-Mono-VO",
+                                columns, rows + inline, block=block)
+    paths += _common.plot_trajectories(setup, trajectories, "gt_substitution")
+    paths.append(_common.write_json(setup.out, "gt_substitution", {"scores": scores}))
+    _common.report("gt_substitution", paths, started)
+    return {"scores": scores, "paths": paths}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,67 @@
+"""The paper's table "Scale alignment": F2F and essential-matrix translations scaled by the depth network.
+
+Rotation from F2F in all rows; the translation is F2F's (or the five-point essential
+matrix's) unit direction times the scale that aligns its triangulated points with the
+depth network's (the paper's procedure), falling back to the pose network's translation
+where the alignment fails; the last row keeps the pose network's translation (RAUM-VO).
+A second table gives how often each scaled translation was accepted (paper: 93-97 %).
+
+    python experiments/scale_alignment.py
+    python experiments/scale_alignment.py --kitti ROOT --checkpoint runs/paper
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+import _common
+import paper_numbers
+
+CONFIG = {
+    "world": "cpu_small",
+    "kitti_sequences": ["09", "10"],
+    "metrics": ["t_err", "ate", "rpe_trans"],
+    "runs": {
+        "F2F translation": {"which": "raumvo", "mode": "scale_aligned", "scale_source": "f2f"},
+        "Essential-matrix translation": {"which": "raumvo", "mode": "scale_aligned", "scale_source": "essential"},
+        "Pose network (RAUM-VO)": {"which": "raumvo", "mode": "raumvo"},
+    },
+    "paper_rows": {"f2f": "F2F translation", "essential": "Essential-matrix translation",
+                   "pose_net": "Pose network (RAUM-VO)"},
+}
+
+
+def main(argv=None, config=CONFIG) -> dict:
+    started = time.time()
+    args = _common.parse_args("scale_alignment", __doc__.splitlines()[0], config, argv)
+    setup = _common.prepare(args, config, kitti_sequences=config["kitti_sequences"])
+    results = _common.run_modes(setup, config["runs"])
+    scores = _common.score_runs(setup, results)
+    columns = _common.columns_for(setup)
+    metrics = config["metrics"]
+    rows = [r for label in config["runs"] for r in _common.rows_from_evaluation(label, scores[label], columns, metrics)]
+    inline, block = _common.paper_rows_for(setup, paper_numbers.TABLE_SCALE_ALIGNMENT, config["paper_rows"], metrics)
+    paths = _common.write_table(setup.out, "scale_alignment", "Scale alignment", columns, rows + inline, block=block)
+    accepted = []
+    for label, per_seq in results.items():
+        if config["runs"][label]["mode"] != "scale_aligned":
+            continue
+        row = {"method": label, "metric": "accepted_pct", "source": "ours"}
+        for name, res in per_seq.items():
+            row[name] = 100.0 * float(np.mean(res.diagnostics.translation_source != "pose_net"))
+        accepted.append(row)
+    paths += _common.write_table(setup.out, "scale_alignment_accepted",
+                                 "Scaled translations accepted (%; the rest fell back to the pose network)",
+                                 list(setup.sequences), accepted)
+    paths += _common.plot_trajectories(setup, {label: {k: r.T_w_cam for k, r in res.items()}
+                                               for label, res in results.items()}, "scale_alignment")
+    paths.append(_common.write_json(setup.out, "scale_alignment",
+                                    {"scores": scores, "fallbacks": _common.fallbacks(results)}))
+    _common.report("scale_alignment", paths, started)
+    return {"scores": scores, "paths": paths}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,225 @@
+"""``raumvo demo``: the whole pipeline on a small synthetic world, in minutes on a laptop CPU.
+
+1. render a small KITTI-like synthetic world (``raumvo_jax.data.synthesize``): training
+   sequences and one test sequence, with ground-truth poses and depth;
+2. match consecutive frames (SIFT, the match cache of ``raumvo_jax.features``);
+3. train a tiny model for a few minutes: phase 1 (Simple-Mono-VO), then phase 2 (RAUM-VO:
+   depth consistency and the F2F rotation loss);
+4. run odometry on the test sequence in the modes ``pose_net`` (phase-1 network) and
+   ``raumvo`` (phase-2 network, rotation from F2F started at the network's rotation);
+5. score both with the KITTI metrics (7-DoF alignment) and write the table and the plot.
+
+Everything lands under ``--out`` (default ``./raumvo_demo``); a second run reuses the world,
+the matches and the checkpoint it finds there (``--fresh`` starts over). The final summary
+says where each file is. The numbers of so small a run say that the pipeline works, not
+how well RAUM-VO does: for that, train longer (``raumvo train --config cpu_small``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import shutil
+import time
+
+import numpy as np
+
+from raumvo_jax.cli import UserError
+
+# The demo's world and training: small enough for about 10 minutes on a 2-core CPU.
+DEMO = {
+    "seed": 0,
+    "image_size": (192, 64),
+    "train_sequences": [0, 1],
+    "test_sequence": 9,
+    "frames": 160,
+    "matcher": "sift",
+    "train_config": "cpu_small",
+    "train_minutes": 4.0,
+    "seconds_per_step": 1.5,   # cpu_small at 192x64, batch 4, on 2 cores (sets the step count)
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="raumvo_demo", help="output folder (default ./raumvo_demo)")
+    parser.add_argument("--frames", type=int, default=DEMO["frames"], help="frames per synthetic sequence")
+    parser.add_argument("--train-minutes", type=float, default=DEMO["train_minutes"],
+                        help="wall-clock budget of the training (both phases)")
+    parser.add_argument("--fresh", action="store_true", help="delete what an earlier demo left in --out first")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def _stage(number: int, text: str) -> float:
+    print(f"[{number}/5] {text}", flush=True)
+    return time.perf_counter()
+
+
+def run(args) -> int:
+    if args.frames < 8:
+        raise UserError(f"--frames must be at least 8, got {args.frames}")
+    if not args.train_minutes > 0:
+        raise UserError(f"--train-minutes must be > 0, got {args.train_minutes}")
+    out = pathlib.Path(args.out).resolve()
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder")
+    if args.fresh and out.exists():
+        shutil.rmtree(out)
+    progress = not args.no_progress
+    started = time.perf_counter()
+    summary = run_demo(out, frames=args.frames, train_minutes=args.train_minutes, progress=progress)
+    print()
+    print(f"raumvo demo finished in {time.perf_counter() - started:.0f} s. Where everything is:")
+    for key, value in summary["paths"].items():
+        print(f"  {key:<22} {value}")
+    print()
+    print(summary["table"])
+    return 0
+
+
+def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], train_minutes: float = DEMO["train_minutes"],
+             progress: bool = True, train_overrides=()) -> dict:
+    """The five stages; returns {"paths": {...}, "metrics": {...}, "table": markdown}."""
+    from raumvo_jax import data, eval as rv_eval, odometry
+
+    out = pathlib.Path(out)
+    world = out / "world"
+    checkpoint = out / "checkpoint"
+    trajectories = out / "trajectories"
+    size = tuple(DEMO["image_size"])
+    train_names = [f"{i:02d}" for i in DEMO["train_sequences"]]
+    test_name = f"{DEMO['test_sequence']:02d}"
+    names = train_names + [test_name]
+    timings = {}
+
+    t0 = _stage(1, f"rendering the synthetic world: {len(names)} sequences x {frames} frames at {size[0]}x{size[1]}")
+    prepare_world(world, DEMO["train_sequences"], [DEMO["test_sequence"]], frames, size, DEMO["seed"], progress=progress)
+    timings["render_s"] = time.perf_counter() - t0
+
+    t0 = _stage(2, f"matching consecutive frames ({DEMO['matcher']})")
+    match_world(world, names, size, DEMO["matcher"], progress=progress)
+    timings["match_s"] = time.perf_counter() - t0
+
+    steps = max(4, int(round(train_minutes * 60.0 / DEMO["seconds_per_step"])))
+    t0 = _stage(3, f"training a small model: {steps} steps, about {train_minutes:g} minutes here "
+                   f"(phase 1, then phase 2 with the F2F rotation loss)")
+    train_small(world, checkpoint, train_names, _config_path(DEMO["train_config"]), overrides=train_overrides,
+                image_size=size, steps=steps, epochs=4, progress=progress)
+    timings["train_s"] = time.perf_counter() - t0
+
+    t0 = _stage(4, f"odometry of test sequence {test_name}: pose_net and raumvo")
+    from raumvo_jax.features import load_match_cache
+    from raumvo_jax.train import load_model
+
+    sequence = data.open_kitti_sequence(str(world), test_name)
+    cache = load_match_cache(world / "matches" / f"{test_name}.npz")
+    results = {}
+    for label, which, mode in (("Simple-Mono-VO (pose_net)", "simple_mono_vo", "pose_net"), ("RAUM-VO (raumvo)", "raumvo", "raumvo")):
+        model = load_model(str(checkpoint), which)
+        settings = odometry.OdometrySettings(mode=mode, max_matches=256)
+        res = odometry.run_sequence(sequence, model, settings, match_cache=cache, progress=progress)
+        odometry.save_result(trajectories / mode, res, timestamps=sequence.times)
+        results[label] = res
+    timings["odometry_s"] = time.perf_counter() - t0
+
+    t0 = _stage(5, "scoring (KITTI metrics, 7-DoF alignment), table and plot")
+    gt = sequence.poses
+    metrics, aligned, sections = {}, {}, []
+    for label, res in results.items():
+        detail = rv_eval.evaluate_sequence_detailed(gt, res.T_w_cam, align="7dof")
+        metrics[label] = detail.metrics
+        aligned[label] = detail.T_w_pred
+        reference = detail.T_w_gt
+        sections.append(f"### {label}\n\n" + rv_eval.format_table(
+            rv_eval.evaluate({test_name: gt}, {test_name: res.T_w_cam}, align="7dof"), "markdown", method=label))
+    raumvo = results["RAUM-VO (raumvo)"].summary()
+    note = (f"F2F replaced the network's rotation on {raumvo['pairs'] - raumvo['f2f_failed']} of {raumvo['pairs']} "
+            f"pairs (the rest fell back to the pose network). t_err and r_err need 100 m of path: '-' when the "
+            f"sequence is shorter.")
+    table = f"## raumvo demo: synthetic sequence {test_name}\n\n" + "\n".join(sections) + "\n" + note + "\n"
+    table_path = out / "table.md"
+    odometry.atomic_write_text(table_path, table)
+    metrics_path = out / "metrics.json"
+    odometry.atomic_write_text(metrics_path, json.dumps({"sequence": test_name, "metrics": metrics,
+                                                         "timings_s": timings}, indent=2, default=_jsonable) + "\n")
+    plot_path = rv_eval.plot_trajectories(reference, aligned, out / "trajectories.png",
+                                          title=f"synthetic sequence {test_name} (7-DoF aligned)")
+    timings["score_s"] = time.perf_counter() - t0
+    paths = {"world (KITTI layout)": str(world), "match caches": str(world / "matches"),
+             "checkpoint": str(checkpoint), "trajectories": str(trajectories), "table": str(table_path),
+             "metrics": str(metrics_path), "trajectory plot": str(plot_path)}
+    return {"paths": paths, "metrics": metrics, "table": table, "timings": timings}
+
+
+def prepare_world(root, train, test, frames: int, size, seed: int, progress: bool = True) -> dict:
+    """Render (or reuse) a synthetic world: sequences ``train + test`` (indices) of ``frames``
+    frames at ``size`` (W, H), KITTI layout under ``root``; returns its ``synth.json``."""
+    from raumvo_jax import data
+
+    root = pathlib.Path(root)
+    indices = [int(i) for i in list(train) + list(test)]
+    manifest_path = root / "synth.json"
+    if manifest_path.exists():
+        manifest = json.loads(manifest_path.read_text())
+        have = sorted(int(s["sequence"]) for s in manifest.get("sequences", []))
+        if (manifest.get("frames") == frames and list(manifest.get("size", [])) == list(size)
+                and manifest.get("seed") == seed and have == sorted(indices)):
+            print("      reusing", root)
+            return manifest
+    if root.exists():
+        shutil.rmtree(root)
+    return data.synthesize(str(root), sequences=indices, num_frames=frames, size=tuple(size), seed=seed,
+                           train=[f"{i:02d}" for i in train], test=[f"{i:02d}" for i in test], progress=progress)
+
+
+def match_world(root, names, size, matcher: str = "sift", progress: bool = True) -> list[str]:
+    """Match caches ``root/matches/NN.npz`` of the named sequences (an up-to-date one is kept)."""
+    from raumvo_jax.features import build_match_cache, get_matcher
+
+    m = get_matcher(matcher)
+    return [str(build_match_cache(str(root), name, m, image_size=tuple(size), progress=progress)) for name in names]
+
+
+def train_small(root, workdir, train_names, config_path, *, overrides=(), image_size=None, steps: int | None = None,
+                epochs: int = 4, progress: bool = True) -> dict:
+    """A short two-phase run of ``raumvo_jax.train.train`` on ``root``'s ``train_names``.
+
+    config_path: a config file (``experiments/configs/*.py``); overrides: ``key=value``
+    strings; image_size: (W, H) network input (default: the config's). ``steps``: total
+    optimiser steps, split evenly over ``epochs`` epochs, the first half phase 1 and the rest
+    phase 2 (default: the config's own epochs). Each epoch ends with odometry on the training
+    sequences, which picks the ``simple_mono_vo`` and ``raumvo`` checkpoints. A finished run
+    with the same config in ``workdir`` is reused as it is (``train`` resumes).
+    """
+    from raumvo_jax.train import apply_overrides, load_config, train
+
+    config = apply_overrides(load_config(config_path), list(overrides))
+    config["data"]["train_sequences"] = list(train_names)
+    config["data"]["test_sequences"] = []
+    if image_size is not None:
+        config["data"]["image_size"] = [int(image_size[0]), int(image_size[1])]
+    if steps is not None:
+        if epochs < 2:
+            raise ValueError(f"train_small: 'epochs' must be >= 2 (one per phase), got {epochs}")
+        per_epoch = max(1, -(-int(steps) // int(epochs)))
+        config["train"].update(samples_per_epoch=per_epoch * int(config["train"]["batch_size"]),
+                               max_epochs=int(epochs), phase2_mode="epoch", phase2_epoch=int(epochs) // 2)
+    return train(config, str(root), str(workdir), progress=progress)
+
+
+def _config_path(name: str) -> pathlib.Path:
+    """``experiments/configs/NAME.py`` of this checkout, or the copy installed with the package."""
+    here = pathlib.Path(__file__).resolve().parent
+    for candidate in (here.parent / "experiments" / "configs" / f"{name}.py", here / "configs" / f"{name}.py"):
+        if candidate.is_file():
+            return candidate
+    raise FileNotFoundError(f"training config {name!r} not found (looked in experiments/configs/)")
+
+
+def _jsonable(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(type(x).__name__)
