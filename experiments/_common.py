@@ -126,12 +126,18 @@ def run_modes(setup: Setup, runs: dict[str, dict], model=None) -> dict[str, dict
     return out
 
 
+_MODELS: dict[tuple[str, str], object] = {}
+
+
 def load_model_cached(setup: Setup, which: str):
-    if which not in setup.models:
+    """``load_model(setup.checkpoint, which)``, once per process: the scripts of one session
+    (and the tests) share the loaded networks and their compiled functions."""
+    key = (os.path.abspath(os.fspath(setup.checkpoint)), which)
+    if key not in _MODELS:
         from raumvo_jax.train import load_model
 
-        setup.models[which] = load_model(setup.checkpoint, which)
-    return setup.models[which]
+        _MODELS[key] = load_model(setup.checkpoint, which)
+    return _MODELS[key]
 
 
 def score(setup: Setup, trajectories: dict[str, np.ndarray]) -> dict:

@@ -67,6 +67,7 @@ def run(args) -> int:
     if args.fresh and out.exists():
         shutil.rmtree(out)
     progress = not args.no_progress
+    _use_compilation_cache(out / ".jax_cache")
     started = time.perf_counter()
     summary = run_demo(out, frames=args.frames, train_minutes=args.train_minutes, progress=progress)
     print()
@@ -150,6 +151,22 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], train_minutes: 
              "checkpoint": str(checkpoint), "trajectories": str(trajectories), "table": str(table_path),
              "metrics": str(metrics_path), "trajectory plot": str(plot_path)}
     return {"paths": paths, "metrics": metrics, "table": table, "timings": timings}
+
+
+def _use_compilation_cache(path: pathlib.Path) -> None:
+    """Keep compiled programs on disk under ``--out`` (unless the user chose a cache already).
+
+    The training loop and the odometry build the same small networks several times (a model
+    per evaluation, per checkpoint loaded): with the cache each program is compiled once, and
+    a second ``raumvo demo`` starts in seconds.
+    """
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def prepare_world(root, train, test, frames: int, size, seed: int, progress: bool = True) -> dict:

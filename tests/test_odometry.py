@@ -271,3 +271,33 @@ def test_save_result_writes_kitti_tum_and_diagnostics_that_read_back(tmp_path):
     assert list(diag.rotation_source) == ["pose_net"] * 5
     with pytest.raises(ValueError, match="timestamps"):
         odometry.save_result(tmp_path / "out", res, timestamps=stamps[:3])
+
+
+def test_raumvo_mode_with_the_real_f2f_recovers_rotations_and_falls_back_without_matches():
+    from raumvo_jax.f2f import synthetic
+
+    rng = np.random.default_rng(9)
+    scenes = synthetic.make_two_view_scenes(5, 120, rng=rng, width=640, height=192, focal=360.0, motion="car",
+                                            max_angle_deg=3.0, noise_px=0.3)
+    T_true = se3.from_rotation_translation(scenes.R_a_b, scenes.t_a_b)
+    T_w = odometry.chain(T_true)
+    oracle = _IndexOracle(T_w)
+    # the "network" is 2 degrees off in rotation: F2F must correct it
+    R_net = synthetic.perturb_rotation(scenes.R_a_b, 2.0, rng)
+    oracle.vectors[:, 3:] = np.asarray(so3.log(R_net), np.float32)
+
+    def pair_matches(i):
+        if i == 3:
+            return Matches.empty()
+        return Matches(scenes.keypoints_a[i].astype(np.float32), scenes.keypoints_b[i].astype(np.float32),
+                       np.ones(120, np.float32))
+
+    settings = odometry.OdometrySettings(mode="raumvo", batch_size=4, max_matches=128)
+    res = odometry.run_odometry("s", 6, _painted_frames(6, []), oracle, settings, K=scenes.K[0],
+                                pair_matches=pair_matches)
+    assert list(res.diagnostics.rotation_source) == ["f2f", "f2f", "f2f", "pose_net", "f2f"]
+    err = synthetic.rotation_error_deg(res.T_rel[:, :3, :3], scenes.R_a_b)
+    assert np.all(err[[0, 1, 2, 4]] < 0.2), err        # F2F: a fraction of a degree (0.3 px noise)
+    np.testing.assert_allclose(err[3], 2.0, atol=1e-3)  # no matches: the network's rotation, as it was
+    assert res.diagnostics.matches_used.tolist() == [120, 120, 120, 0, 120]
+    assert np.all(res.diagnostics.f2f_steps[[0, 1, 2, 4]] > 0)
