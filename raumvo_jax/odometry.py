@@ -412,6 +412,36 @@ def _default_f2f_solver(max_steps: int = 50, min_matches: int = 8):
     return solve
 
 
+def _baselines(mode: str):
+    """``raumvo_jax.f2f.baselines`` (PnP, five-point, scale alignment), or a clear error."""
+    try:
+        from raumvo_jax.f2f import baselines
+    except ImportError:
+        raise ValueError(f"odometry: mode {mode!r} needs the two-view baselines of raumvo_jax.f2f.baselines "
+                         "(PnP with RANSAC, five-point, the paper's scale alignment), which this build lacks") from None
+    return baselines
+
+
+def _baseline_function(mode: str, *names):
+    module = _baselines(mode)
+    for name in names:
+        if hasattr(module, name):
+            return getattr(module, name)
+    raise ValueError(f"odometry: mode {mode!r}: raumvo_jax.f2f.baselines has none of {', '.join(names)}")
+
+
+def _default_pnp_solver():
+    return _baseline_function("pnp", "pnp_from_depth")
+
+
+def _default_essential_solver():
+    return _baseline_function("scale_aligned", "five_point")
+
+
+def _default_scale_aligner():
+    return _baseline_function("scale_aligned", "scale_alignment")
+
+
 def _solve_f2f_pairs(solver, kp_a, kp_b, weights, K, R_init, batch_size, progress):
     """Run ``solver`` over P pairs in padded batches; returns numpy dict of (P, ...) arrays."""
     num = kp_a.shape[0]
@@ -488,6 +518,12 @@ def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
         raise ValueError(f"odometry: mode {mode!r} needs matches and intrinsics K for sequence {name!r}")
     if mode in MODES_NEEDING_DEPTH and predict_depth is None:
         raise ValueError(f"odometry: mode {mode!r} needs a depth network (predict_depth)")
+    if mode in ("pnp", "f2f_pnp") and pnp_solver is None:
+        pnp_solver = _default_pnp_solver()
+    if mode == "scale_aligned":
+        scale_aligner = scale_aligner or _default_scale_aligner()
+        if settings.scale_source == "essential" and essential_solver is None:
+            essential_solver = _default_essential_solver()
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     num_pairs = num_frames - 1
@@ -541,12 +577,6 @@ def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
             if mode == "pnp":
                 R_other, R_ok, rot_name = np.full((num_pairs, 3, 3), np.nan), np.zeros(num_pairs, bool), "pnp"
             trans_name = "pnp" if mode in ("pnp", "f2f_pnp") else settings.scale_source
-            if mode in ("pnp", "f2f_pnp") and pnp_solver is None:
-                pnp_solver = _default_pnp_solver()
-            if mode == "scale_aligned":
-                scale_aligner = scale_aligner or _default_scale_aligner()
-                if settings.scale_source == "essential":
-                    essential_solver = essential_solver or _default_essential_solver()
             timings["depth"] = timings["pnp"] = timings["scale"] = 0.0
             for start, stop in _progress(_batches(num_pairs, settings.batch_size),
                                          -(-num_pairs // settings.batch_size), "depth + two-view", progress):

@@ -301,3 +301,73 @@ def test_raumvo_mode_with_the_real_f2f_recovers_rotations_and_falls_back_without
     np.testing.assert_allclose(err[3], 2.0, atol=1e-3)  # no matches: the network's rotation, as it was
     assert res.diagnostics.matches_used.tolist() == [120, 120, 120, 0, 120]
     assert np.all(res.diagnostics.f2f_steps[[0, 1, 2, 4]] > 0)
+
+
+def _painted_depth(images):
+    # depth map = the painted frame index (so a test can tell which frame's depth arrived)
+    return np.rint(images[..., :1] * 100).astype(np.float32)
+
+
+@pytest.mark.parametrize("mode", ["pnp", "f2f_pnp", "scale_aligned"])
+def test_depth_modes_combine_the_estimates_as_the_paper_and_fall_back(mode):
+    rng = np.random.default_rng(10)
+    T_w = _trajectory(rng, 6)
+    T_true = se3.relative_consecutive(T_w)
+    oracle = _IndexOracle(T_w)
+    oracle.vectors[:, :3] *= 0.5  # the network's translation is off by a factor 2
+    oracle.vectors[:, 3:] += 0.01  # and its rotation a little
+    T_pn = np.asarray(se3.from_pose_vector(oracle.vectors.astype(np.float64)))
+    R_f2f = T_true[:, :3, :3]
+    seen_depth = []
+
+    def pnp(a, b, depth_a, K):
+        p = int(np.rint(a[0, 0]))
+        seen_depth.append((p, float(depth_a[0, 0])))
+        return (None, 3) if p == 2 else (T_true[p], 40)
+
+    def scale(a, b, depth_a, K, R, t_dir):
+        p = int(np.rint(a[0, 0]))
+        seen_depth.append((p, float(depth_a[0, 0])))
+        return None if p == 2 else float(np.linalg.norm(T_true[p, :3, 3]))
+
+    def essential(a, b, K):
+        p = int(np.rint(a[0, 0]))
+        t = T_true[p, :3, 3]
+        return T_true[p, :3, :3], t / np.linalg.norm(t)
+
+    class _Solver(_RecordingSolver):
+        def __call__(self, *args):
+            out = super().__call__(*args)
+            idx = np.clip(np.rint(args[0][:, 0, 0]).astype(int), 0, 4)
+            t = T_true[idx, :3, 3]
+            out["translation"] = t / np.linalg.norm(t, axis=-1, keepdims=True)
+            return out
+
+    solver = _Solver(R_f2f, fail={1})
+    settings = odometry.OdometrySettings(mode=mode, batch_size=2, max_matches=16, min_matches=8)
+    res = odometry.run_odometry("s", 6, _painted_frames(6, []), oracle, settings, K=np.eye(3),
+                                pair_matches=_index_matches(10), predict_depth=_painted_depth, f2f_solver=solver,
+                                pnp_solver=pnp, scale_aligner=scale, essential_solver=essential)
+    d = res.diagnostics
+    # the depth handed to PnP / the alignment is the one of frame a of the pair
+    assert all(p == depth for p, depth in seen_depth)
+    # scale alignment needs F2F's translation direction: not tried where F2F failed (pair 1)
+    assert sorted(p for p, _ in seen_depth) == ([0, 2, 3, 4] if mode == "scale_aligned" else list(range(5)))
+    for p in range(5):
+        R, t = res.T_rel[p, :3, :3], res.T_rel[p, :3, 3]
+        if mode == "pnp":
+            src = "pose_net" if p == 2 else "pnp"
+            assert d.rotation_source[p] == src and d.translation_source[p] == src
+            np.testing.assert_allclose(res.T_rel[p], T_pn[p] if p == 2 else T_true[p], atol=1e-6)
+            assert d.pnp_inliers[p] == (3 if p == 2 else 40)
+        else:
+            assert d.rotation_source[p] == ("pose_net" if p == 1 else "f2f")
+            np.testing.assert_allclose(R, T_pn[p, :3, :3] if p == 1 else R_f2f[p], atol=1e-6)
+            if mode == "f2f_pnp":
+                assert d.translation_source[p] == ("pose_net" if p == 2 else "pnp")
+                np.testing.assert_allclose(t, T_pn[p, :3, 3] if p == 2 else T_true[p, :3, 3], atol=1e-6)
+            else:  # scale_aligned: F2F's direction, the alignment's scale; pair 1 (F2F failed) and 2 fall back
+                ok = p not in (1, 2)
+                assert d.translation_source[p] == ("f2f" if ok else "pose_net")
+                np.testing.assert_allclose(t, T_true[p, :3, 3] if ok else T_pn[p, :3, 3], atol=1e-6)
+                assert np.isfinite(d.scale[p]) == ok
