@@ -76,6 +76,7 @@ def run(args) -> int:
                                          confidence_threshold=args.confidence)
     if args.stride < 1:
         raise UserError(f"--stride must be >= 1, got {args.stride}")
+    odometry.check_estimators(settings)
     sources = _open_sources(args)  # every sequence checked before the model is loaded
 
     needs_matches = args.mode in odometry.MODES_NEEDING_MATCHES

@@ -54,6 +54,7 @@ __all__ = [
     "PairDiagnostics",
     "OdometryResult",
     "check_mode",
+    "check_estimators",
     "pad_matches",
     "network_frame",
     "select_motion",
@@ -440,6 +441,16 @@ def _default_essential_solver():
 
 def _default_scale_aligner():
     return _baseline_function("scale_aligned", "scale_alignment")
+
+
+def check_estimators(settings: OdometrySettings) -> None:
+    """Raise ``ValueError`` now (before any work) if a default estimator the mode needs is missing."""
+    if settings.mode in ("pnp", "f2f_pnp"):
+        _default_pnp_solver()
+    if settings.mode == "scale_aligned":
+        _default_scale_aligner()
+        if settings.scale_source == "essential":
+            _default_essential_solver()
 
 
 def _solve_f2f_pairs(solver, kp_a, kp_b, weights, K, R_init, batch_size, progress):
