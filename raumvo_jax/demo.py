@@ -34,10 +34,10 @@ DEMO = {
     "image_size": (192, 64),
     "train_sequences": [0, 1],
     "test_sequence": 9,
-    "frames": 160,
+    "frames": 120,
     "matcher": "sift",
     "train_config": "cpu_small",
-    "train_minutes": 4.0,
+    "train_minutes": 3.0,
     "seconds_per_step": 1.5,   # cpu_small at 192x64, batch 4, on 2 cores (sets the step count)
 }
 
