@@ -156,7 +156,7 @@ def _plot_curves(setup, curves) -> str:
         axes[1].plot(rec["step"], rec["rotation"], label=adjoint)
         axes[2].plot(rec["grad_step"], rec["rotation_grad_pose"], marker="o", label=adjoint)
     axes[0].set_title("total loss"); axes[1].set_title("rotation loss (L1, rad)")
-    axes[2].set_title("|d rotation loss / d pose params|"); axes[2].set_yscale("log")
+    axes[2].set_title("|d rotation loss / d pose params|"); axes[2].set_yscale("symlog", linthresh=1e-8)
     for ax in axes:
         ax.set_xlabel("phase-2 step"); ax.legend()
     fig.tight_layout()

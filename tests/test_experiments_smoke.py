@@ -1,0 +1,101 @@
+"""Every experiment script runs end to end on the smoke world (tiny: 64x32, a few frames,
+the smoke network) and writes its tables, plots and JSON record where it says.
+
+The world, its matches and the smoke checkpoint are made once for the module (the scripts
+share them through ``--work``, as they do for a user).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import pathlib
+import sys
+
+import pytest
+
+EXPERIMENTS = pathlib.Path(__file__).resolve().parents[1] / "experiments"
+sys.path.insert(0, str(EXPERIMENTS))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+from _jax_cache import cache_dir, compilation_cache  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compile_once(tmp_path_factory):
+    with compilation_cache(cache_dir(tmp_path_factory)):
+        yield
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    return tmp_path_factory.mktemp("experiments_work")
+
+
+def _run(module_name, work, out, *extra, config=None):
+    module = __import__(module_name)
+    argv = ["--world", "smoke", "--work", str(work), "--out", str(out), "--no-progress", *extra]
+    return module.main(argv) if config is None else module.main(argv, config)
+
+
+def _table(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_main_table_writes_ours_and_the_papers_rows(work, tmp_path, capsys):
+    result = _run("main_table", work, tmp_path)
+    out = capsys.readouterr().out
+    assert str(tmp_path / "main_table.md") in out  # it says where the results are
+    rows = _table(tmp_path / "main_table.csv")
+    ours = [r for r in rows if r["source"] == "ours"]
+    assert {r["method"] for r in ours} == {"Simple-Mono-VO", "RAUM-VO"}
+    ate = [float(r["09"]) for r in ours if r["metric"] == "ate"]
+    assert len(ate) == 2 and all(v >= 0 for v in ate)
+    paper = [r for r in rows if r["source"] == "paper" and r["method"] == "RAUM-VO" and r["metric"] == "t_err"]
+    assert float(paper[0]["09"]) == 2.927  # the published block, under its own columns
+    assert (tmp_path / "main_table_09.png").stat().st_size > 0
+    record = json.loads((tmp_path / "main_table.json").read_text())
+    assert set(record["fallbacks"]["RAUM-VO"]["09"]["rotation_source"]) <= {"f2f", "pose_net"}
+    assert result["scores"]["RAUM-VO"]["sequences"]["09"]["frames"] == 8
+
+
+def test_gt_rotation_substitution_removes_the_rotation_error(work, tmp_path):
+    result = _run("gt_substitution", work, tmp_path)
+    scores = result["scores"]
+    # Ground-truth rotations in every pair: the rotation part of every RPE term is exactly gt's.
+    assert scores["Ground-truth rotation"]["sequences"]["09"]["rpe_rot"] < 1e-3
+    assert (tmp_path / "gt_substitution.md").exists()
+
+
+def test_f2f_init_table_has_the_three_starts(work, tmp_path):
+    _run("f2f_init", work, tmp_path)
+    rows = _table(tmp_path / "f2f_init.csv")
+    assert {r["method"] for r in rows if r["source"] == "ours"} == {
+        "Identity", "Constant motion", "Pose network (RAUM-VO)"}
+    solver = _table(tmp_path / "f2f_init_solver.csv")
+    assert {r["metric"] for r in solver} == {"f2f_failed_pct", "f2f_mean_steps"}
+
+
+@pytest.mark.parametrize("name, labels", [
+    ("pnp_vs_posenet", {"Pose network (Simple-Mono-VO)", "PnP", "F2F rotation, PnP translation",
+                        "F2F rotation, pose-network translation"}),
+    ("scale_alignment", {"F2F translation", "Essential-matrix translation", "Pose network (RAUM-VO)"}),
+])
+def test_pnp_and_scale_alignment_tables(work, tmp_path, name, labels):
+    pytest.importorskip("raumvo_jax.f2f.baselines", reason="PnP / five-point / scale alignment not in this build")
+    _run(name, work, tmp_path)
+    rows = _table(tmp_path / f"{name}.csv")
+    assert {r["method"] for r in rows if r["source"] == "ours"} == labels
+
+
+def test_gradient_ablation_records_curves_and_final_errors(work, tmp_path):
+    import f2f_grad_ablation
+
+    config = dict(f2f_grad_ablation.CONFIG, adjoints=["stop"], warmup_steps=0, steps=2, log_every=2)
+    result = _run("f2f_grad_ablation", work, tmp_path, config=config)
+    curve = result["curves"]["stop"]
+    assert len(curve["loss"]) == 2 and len(curve["rotation_grad_pose"]) == 1
+    assert all(g >= 0 for g in curve["rotation_grad_pose"])
+    assert (tmp_path / "f2f_grad_ablation_curves.png").stat().st_size > 0
+    assert "ate" in {r["metric"] for r in _table(tmp_path / "f2f_grad_ablation.csv")}
