@@ -71,8 +71,8 @@ def test_trajectory_deterministic():
     assert not np.allclose(a.T_world_cam, c.T_world_cam)
 
 
-def test_depth_is_exact_against_analytic_planes(atlas, drive):
-    """Road pixels: depth = h / (ray . down); independent of the renderer's face loop."""
+def test_depth_backprojects_onto_scene_surfaces(atlas, drive):
+    """Every pixel's depth puts its 3D point on a box or the road; road depth in closed form."""
     traj, city = drive
     W, H = 96, 32
     K = syn.kitti_like_intrinsics((W, H))
@@ -93,8 +93,27 @@ def test_depth_is_exact_against_analytic_planes(atlas, drive):
                     (P[..., None, :] <= boxes[:, 3:] + tol[..., None]), axis=-1).any(-1)
     on_road = np.abs(P[..., 2]) < tol[..., 0]
     assert np.all((inside | on_road)[hit])
+    # road pixels: the ray (float64) meets the plane z = 0 at depth -o_z / (R_world_cam ray)_z
+    road = hit & (np.abs(P[..., 2]) < 1e-3)
+    assert road.mean() > 0.2
+    ref = -T[2, 3] / (rays @ T[2, :3])
+    np.testing.assert_allclose(depth[road], ref[road], rtol=1e-5)
     # sky: a ray above the horizon far from buildings has no depth; the lower image rows see the road
     assert np.all(depth[-1] > 0)
+
+
+def test_batched_small_faces_equal_face_by_face(atlas, drive):
+    """The vectorised pass over small faces gives the z-buffer of drawing each face alone."""
+    traj, city = drive
+    size = (70, 23)  # not a multiple of the culling tile
+    a = syn.Renderer(city, atlas, syn.kitti_like_intrinsics(size), size)
+    b = syn.Renderer(city, atlas, syn.kitti_like_intrinsics(size), size)
+    b._SMALL = 0  # every face through the one-by-one loop
+    for i in (5, 150):
+        ia, da = a.render(traj.T_world_cam[i])
+        ib, db = b.render(traj.T_world_cam[i])
+        np.testing.assert_array_equal(da, db)
+        np.testing.assert_allclose(ia, ib, atol=1e-6)
 
 
 def test_view_synthesis_reproduces_frame(atlas, drive):
