@@ -67,6 +67,7 @@ __all__ = [
     "save_result",
     "load_diagnostics",
     "atomic_write_text",
+    "sample_depth",
 ]
 
 MODES = ("pose_net", "raumvo", "pnp", "f2f_pnp", "scale_aligned")
@@ -431,16 +432,45 @@ def _baseline_function(mode: str, *names):
     raise ValueError(f"odometry: mode {mode!r}: raumvo_jax.f2f.baselines has none of {', '.join(names)}")
 
 
+def sample_depth(depth_map: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """Bilinear depth (N,) at keypoints (N, 2) pixels of an (H, W) map (as the paper samples
+    its depth map at the matches); pixel centres at integers, border clamped."""
+    import cv2
+
+    pts = np.asarray(keypoints, np.float32).reshape(-1, 1, 2)
+    out = cv2.remap(np.asarray(depth_map, np.float32), pts[..., 0], pts[..., 1], interpolation=cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1).astype(np.float64)
+
+
 def _default_pnp_solver():
-    return _baseline_function("pnp", "pnp_from_depth")
+    pnp_from_depth = _baseline_function("pnp", "pnp_from_depth")
+
+    def pnp(keypoints_a, keypoints_b, depth_map, K):
+        res = pnp_from_depth(keypoints_a, keypoints_b, sample_depth(depth_map, keypoints_a), K)
+        if not res.success:
+            return None, int(np.sum(res.inliers))
+        return se3.from_rotation_translation(np.asarray(res.rotation), np.asarray(res.translation)), int(np.sum(res.inliers))
+
+    return pnp
 
 
 def _default_essential_solver():
-    return _baseline_function("scale_aligned", "five_point")
+    """None: the default scale aligner runs the paper's own essential-matrix procedure."""
+    _baseline_function("scale_aligned", "align_translation_scale")
+    return None
 
 
 def _default_scale_aligner():
-    return _baseline_function("scale_aligned", "scale_alignment")
+    align = _baseline_function("scale_aligned", "align_translation_scale")
+
+    def aligner(keypoints_a, keypoints_b, depth_map, K, rotation, direction):
+        # direction None: the translation direction of the paper's essential-matrix procedure
+        res = align(keypoints_a, keypoints_b, sample_depth(depth_map, keypoints_a), K,
+                    translation_dir=direction, rotation=None if direction is None else rotation)
+        return (np.asarray(res.translation, np.float64), float(res.scale)) if res.accepted else None
+
+    return aligner
 
 
 def check_estimators(settings: OdometrySettings) -> None:
@@ -519,7 +549,8 @@ def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
     with rotation, translation, eigenvalue_ratio, num_steps, success;
     pnp_solver(kp_a (n, 2), kp_b (n, 2), depth_a (H, W), K) -> (T_a_b (4, 4) | None, inliers);
     essential_solver(kp_a, kp_b, K) -> (R_a_b, unit t_a_b) | None;
-    scale_aligner(kp_a, kp_b, depth_a, K, R_a_b, unit t_a_b) -> scale | None.
+    scale_aligner(kp_a, kp_b, depth_a, K, R_a_b, unit t_a_b or None) -> (t_a_b (3,), scale) | None
+    (None direction: the aligner's own essential-matrix direction, the paper's procedure).
     """
     check_mode(settings.mode, settings.f2f_init, settings.scale_source)
     mode = settings.mode
@@ -612,16 +643,20 @@ def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
                         timings["pnp"] += time.perf_counter() - t0
                     else:
                         R_use = R_other[p] if R_ok[p] else R_pn[p]
+                        direction, tried = None, False
                         if settings.scale_source == "f2f":
-                            direction = f2f_translation[p] if translation_ok[p] else None
-                        else:
+                            direction, tried = (f2f_translation[p], True) if translation_ok[p] else (None, False)
+                        elif essential_solver is not None:
                             est = essential_solver(a, b, K)
                             direction = None if est is None else np.asarray(est[1], np.float64)
-                        if direction is not None and np.all(np.isfinite(direction)):
-                            s = scale_aligner(a, b, depth[p - start], K, R_use, direction)
-                            if s is not None and np.isfinite(s):
-                                diag.scale[p] = float(s)
-                                t_other[p], t_ok[p] = float(s) * direction, True
+                            tried = direction is not None
+                        else:
+                            tried = True  # the aligner's own essential-matrix direction
+                        if tried and (direction is None or np.all(np.isfinite(direction))):
+                            out = scale_aligner(a, b, depth[p - start], K, R_use, direction)
+                            if out is not None and np.all(np.isfinite(out[0])) and np.isfinite(out[1]):
+                                diag.scale[p] = float(out[1])
+                                t_other[p], t_ok[p] = np.asarray(out[0], np.float64), True
                         timings["scale"] += time.perf_counter() - t0
 
     T_rel, diag.rotation_source[:], diag.translation_source[:] = select_motion(

@@ -328,7 +328,10 @@ def test_depth_modes_combine_the_estimates_as_the_paper_and_fall_back(mode):
     def scale(a, b, depth_a, K, R, t_dir):
         p = int(np.rint(a[0, 0]))
         seen_depth.append((p, float(depth_a[0, 0])))
-        return None if p == 2 else float(np.linalg.norm(T_true[p, :3, 3]))
+        if p == 2:
+            return None
+        scale_ = float(np.linalg.norm(T_true[p, :3, 3]))
+        return scale_ * t_dir, scale_
 
     def essential(a, b, K):
         p = int(np.rint(a[0, 0]))
@@ -371,3 +374,45 @@ def test_depth_modes_combine_the_estimates_as_the_paper_and_fall_back(mode):
                 assert d.translation_source[p] == ("f2f" if ok else "pose_net")
                 np.testing.assert_allclose(t, T_true[p, :3, 3] if ok else T_pn[p, :3, 3], atol=1e-6)
                 assert np.isfinite(d.scale[p]) == ok
+
+
+@pytest.mark.parametrize("mode, scale_source", [("pnp", "f2f"), ("f2f_pnp", "f2f"), ("scale_aligned", "f2f"),
+                                                ("scale_aligned", "essential")])
+def test_depth_modes_with_the_real_baselines_recover_metric_motion(mode, scale_source):
+    # A bumpy scene whose depth the "depth network" knows exactly (keypoints on integer pixels,
+    # so bilinear sampling is exact): PnP and the scale alignment must return the true metric
+    # translation of each pair.
+    rng = np.random.default_rng(11)
+    W, H, f, Z = 160, 96, 120.0, 12.0
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    yaw = rng.uniform(-0.03, 0.03, 4)
+    T_true = se3.from_rotation_translation(so3.exp(np.stack([np.zeros(4), yaw, np.zeros(4)], -1)),
+                                           np.stack([rng.normal(0, 0.02, 4), rng.normal(0, 0.02, 4),
+                                                     np.full(4, 1.0)], -1))
+    T_w = odometry.chain(T_true)
+    oracle = _IndexOracle(T_w)
+    oracle.vectors[:, :3] *= 0.5  # a network with the wrong scale: the baselines must fix it
+    kp_a = np.stack(np.meshgrid(np.arange(10, W - 10, 12), np.arange(10, H - 10, 9)), -1).reshape(-1, 2).astype(float)
+    vv, uu = np.mgrid[0:H, 0:W]
+    depth_map = (Z + 4 * np.sin(uu / 7.0) + 3 * np.cos(vv / 5.0)).astype(np.float32)
+
+    def pair_matches(p):
+        z = depth_map[kp_a[:, 1].astype(int), kp_a[:, 0].astype(int)].astype(np.float64)
+        X_a = np.concatenate([(kp_a - K[:2, 2]) / f, np.ones((len(kp_a), 1))], 1) * z[:, None]
+        X_b = (X_a - T_true[p, :3, 3]) @ T_true[p, :3, :3]
+        kp_b = X_b[:, :2] / X_b[:, 2:] * f + K[:2, 2]
+        return Matches(kp_a.astype(np.float32), kp_b.astype(np.float32), np.ones(len(kp_a), np.float32))
+
+    depth = lambda images: np.broadcast_to(depth_map[None, ..., None], images.shape[:3] + (1,))  # noqa: E731
+    settings = odometry.OdometrySettings(mode=mode, scale_source=scale_source, batch_size=2, max_matches=128)
+    frames = lambda i: np.full((H, W, 3), i / 100.0, np.float32)  # noqa: E731
+    res = odometry.run_odometry("s", 5, frames, oracle, settings, K=K, pair_matches=pair_matches,
+                                predict_depth=depth)
+    src = res.diagnostics.translation_source
+    expected = {"pnp": "pnp", "f2f_pnp": "pnp", "scale_aligned": scale_source}[mode]
+    assert list(src) == [expected] * 4, list(src)
+    np.testing.assert_allclose(res.T_rel[:, :3, 3], T_true[:, :3, 3], atol=0.02)
+    if mode != "pnp":
+        assert list(res.diagnostics.rotation_source) == ["f2f"] * 4
+    np.testing.assert_allclose(np.asarray(so3.angle(np.swapaxes(res.T_rel[:, :3, :3], -1, -2) @ T_true[:, :3, :3])),
+                               0, atol=2e-3)
