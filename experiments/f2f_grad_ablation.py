@@ -71,7 +71,7 @@ def main(argv=None, config=CONFIG) -> dict:
 
     from raumvo_jax.train import model_from_state
     from raumvo_jax.train.state import create_train_state
-    from raumvo_jax.train.step import make_train_step
+    from raumvo_jax.train.step import make_mesh, make_train_step, replicate, shard_batch
 
     started = time.time()
     args = _common.parse_args("f2f_grad_ablation", __doc__.splitlines()[0], config, argv)
@@ -80,7 +80,11 @@ def main(argv=None, config=CONFIG) -> dict:
     train_config = _train_config(setup, world, config)
     batches = _common.training_batches(setup, train_config, config["warmup_steps"] + config["steps"], config["seed"])
 
-    state = create_train_state(jax.random.key(config["seed"]), train_config)
+    # Placed on the device mesh as raumvo_jax.train's loop does, so the loop's compiled steps
+    # (same config, same shapes) are the ones used here.
+    mesh = make_mesh()
+    batches = [shard_batch(b, mesh) for b in batches]
+    state = replicate(create_train_state(jax.random.key(config["seed"]), train_config), mesh)
     step1 = make_train_step(train_config, phase=1)
     for batch in batches[: config["warmup_steps"]]:
         state, _ = step1(state, batch)
@@ -92,7 +96,7 @@ def main(argv=None, config=CONFIG) -> dict:
         cfg["f2f"]["adjoint"] = adjoint
         step2 = make_train_step(cfg, phase=2)
         grad_norm = _pose_grad_norm_fn(cfg)
-        state = jax.tree_util.tree_map(lambda x: x, warm)
+        state = replicate(warm, mesh)
         record = {"step": [], "loss": [], "rotation": [], "photometric": [], "f2f_success": [], "seconds": [],
                   "grad_step": [], "rotation_grad_pose": [], "rotation_grad_depth": []}
         if setup.progress:
