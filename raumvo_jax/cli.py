@@ -19,15 +19,11 @@ from raumvo_jax._version import __version__
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "evaluate": ("raumvo_jax.eval._cli", "KITTI odometry metrics (t_err, r_err, ATE, RPE), tables and plots of predicted trajectories"),
-    "match": ("raumvo_jax.features._cli", "match consecutive frames of KITTI-layout sequences into a match cache"),
     "synth": ("raumvo_jax.data._cli", "render a synthetic KITTI-like dataset (images, depth, poses) in the KITTI layout"),
     "match": ("raumvo_jax.features._cli", "match consecutive frames of KITTI-layout sequences into a match cache"),
     "train": ("raumvo_jax.train._cli", "train the depth and pose networks (two phases: Simple-Mono-VO, RAUM-VO) from a config"),
-    "evaluate": ("raumvo_jax.eval._cli", "KITTI odometry metrics (t_err, r_err, ATE, RPE), tables and plots of predicted trajectories"),
-    "match": ("raumvo_jax.features._cli", "match consecutive frames of KITTI-layout sequences into a match cache"),
-    "synth": ("raumvo_jax.data._cli", "render a synthetic KITTI-like dataset (images, depth, poses) in the KITTI layout"),
     "odometry": ("raumvo_jax._odometry_cli", "run a checkpoint over sequences: trajectories (KITTI + TUM) and diagnostics"),
+    "evaluate": ("raumvo_jax.eval._cli", "KITTI odometry metrics (t_err, r_err, ATE, RPE), tables and plots of predicted trajectories"),
     "demo": ("raumvo_jax.demo", "the whole pipeline on a small synthetic world in minutes: table and plot"),
 }
 

@@ -18,6 +18,22 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED_DATA = pathlib.Path(os.environ.get("RAUMVO_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _session_compilation_cache(tmp_path_factory):
+    """One persistent XLA compilation cache per pytest session (it starts empty).
+
+    Many tests build the same small programs (smoke networks, F2F solves); XLA on a 2-core CPU
+    would compile each of them again. Results are unchanged; only compile time is saved.
+    """
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).parent))
+    from _jax_cache import cache_dir, compilation_cache
+
+    with compilation_cache(cache_dir(tmp_path_factory)):
+        yield
+
+
 @pytest.fixture
 def shared_data() -> pathlib.Path:
     """``../shared/data`` (real KITTI poses, frames, published trajectories), or skip."""
