@@ -71,6 +71,17 @@ def _run(fa, fb, R0, w=None, **kw):
     return res, np.asarray(loss), [np.asarray(g) for g in grads]
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _cheap_compiles():
+    """XLA's optimisation passes cost more CPU than these tiny programs ever run:
+    skipping most of them halves this module's CPU time (114 -> ~54 s). The
+    gradients agree with the optimised build to ~1e-11; restored afterwards."""
+    previous = jax.config.values["jax_disable_most_optimizations"]
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", previous)
+
+
 @pytest.fixture(scope="module")
 def scenes():
     return make_two_view_scenes(B, N, rng=np.random.default_rng(0), noise_px=0.5)
@@ -297,7 +308,11 @@ def test_gradients_match_finite_differences_through_pixels_intrinsics_weights(sc
         return loss.sum(), [np.asarray(g_kpa), np.asarray(g_kpb), np.asarray(g_K), g[3]]
 
     _, grads = loss_and_grads(*inputs)
-    for which, eps in ((0, 1e-3), (1, 1e-3), (2, 1e-3), (3, 1e-3)):
+    # Steps in each input's own scale: keypoints and weights 1e-3, intrinsics
+    # (hundreds of px) 0.1 px. At 1e-3 px the K signal (~4e-6 in the loss) is
+    # within ~1e-4 of the converged solve's rounding noise; at 0.1 px the
+    # difference quotient agrees with 0.03 px to 1e-5 (no truncation error).
+    for which, eps in ((0, 1e-3), (1, 1e-3), (2, 1e-1), (3, 1e-3)):
         d = rng.normal(size=inputs[which].shape)
         if which == 2:
             d = d * np.array([[1.0, 0, 1], [0, 1, 1], [0, 0, 0]])  # fx, fy, cx, cy only
