@@ -35,13 +35,13 @@ import functools
 import io
 import json
 import os
-import tempfile
 import time
 from collections.abc import Callable, Sequence as SequenceABC
 from typing import Any
 
 import numpy as np
 
+from raumvo_jax._atomic import atomic_write_text
 from raumvo_jax.geometry import se3, so3
 
 __all__ = [
@@ -668,24 +668,6 @@ def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
 
 
 # ----------------------------------------------------------------------------- writing
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder + ``os.replace``."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
 
 def save_result(out_dir: str | os.PathLike, result: OdometryResult, timestamps=None, frame_stride: int = 1) -> dict[str, str]:
     """Write a trajectory and its diagnostics, each file atomically.

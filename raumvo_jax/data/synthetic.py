@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from raumvo_jax._atomic import atomic_write_text
 from raumvo_jax.data.textures import MATERIAL_INDEX, TextureAtlas, build_atlas, sample_atlas, wrap
 from raumvo_jax.geometry import camera, se3, so3
 
@@ -894,10 +895,7 @@ def _calib_text(K: np.ndarray) -> str:
 
 
 def _write_text(path: str, text: str) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    atomic_write_text(path, text)
 
 
 def poses_text(poses: np.ndarray) -> str:

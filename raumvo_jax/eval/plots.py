@@ -21,13 +21,13 @@ module never changes a notebook's backend and leaks no open figures.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from raumvo_jax._atomic import atomic_path
 from raumvo_jax.eval.kitti_metrics import SEGMENT_LENGTHS
 
 __all__ = ["plot_trajectories", "plot_segment_errors", "plot_rotation_errors"]
@@ -41,15 +41,8 @@ def _figure(size) -> Figure:
 
 def _save(fig, path) -> str:
     path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".png",
-                               dir=os.path.dirname(os.path.abspath(path)))
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 

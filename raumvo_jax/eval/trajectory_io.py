@@ -35,12 +35,12 @@ Errors name the file and, where it applies, the line (1-based):
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from typing import NamedTuple
 
 import numpy as np
 
+from raumvo_jax._atomic import atomic_write_text
 from raumvo_jax.geometry import se3, so3
 
 __all__ = [
@@ -213,17 +213,7 @@ def _check_poses(poses, func: str) -> np.ndarray:
 
 
 def _write_atomic(path, text: str) -> None:
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, text)
 
 
 def _format_rows(values: np.ndarray) -> str:

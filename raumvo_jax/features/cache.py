@@ -28,15 +28,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import pathlib
 import shutil
-import tempfile
 from typing import Any, Mapping
 
 import cv2
 import numpy as np
 
+from raumvo_jax._atomic import atomic_path
 from raumvo_jax.features._api import Features, Matcher
 from raumvo_jax.features._types import Matches
 
@@ -201,18 +200,8 @@ class _FrameSource:
 
 
 def _atomic_savez(path: pathlib.Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez_compressed(tmp, **arrays)
 
 
 def _pack(matches: list[Matches], width: int | None = None) -> dict[str, np.ndarray]:

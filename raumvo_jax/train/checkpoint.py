@@ -26,6 +26,7 @@ import pathlib
 import jax
 import orbax.checkpoint as ocp
 
+from raumvo_jax._atomic import atomic_write_json
 from raumvo_jax.train.state import TrainState
 
 __all__ = ["CHECKPOINT_KINDS", "state_to_tree", "tree_to_state", "save_checkpoint", "restore_checkpoint",
@@ -85,12 +86,7 @@ def restore_checkpoint(run_dir, kind: str, template: TrainState):
 
 
 def write_json_atomic(path, obj) -> None:
-    path = pathlib.Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-        f.write("\n")
-    os.replace(tmp, path)
+    atomic_write_json(path, obj)
 
 
 def read_run_config(run_dir) -> dict:

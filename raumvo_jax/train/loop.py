@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from raumvo_jax._atomic import atomic_write_text
 from raumvo_jax.train.checkpoint import (latest_step, restore_checkpoint, save_checkpoint, write_json_atomic)
 from raumvo_jax.train.config import config_to_json, flatten
 from raumvo_jax.train.state import create_train_state, learning_rate, set_learning_rate
@@ -210,10 +211,7 @@ def _truncate_log(path: pathlib.Path, key: str, last: int) -> None:
         return
     with open(path) as f:
         lines = [ln for ln in f if ln.strip() and json.loads(ln).get(key, -1) <= last]
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        f.writelines(lines)
-    os.replace(tmp, path)
+    atomic_write_text(path, "".join(lines))
 
 
 def _scalars(metrics) -> dict:
