@@ -1,6 +1,6 @@
 """Speed of the KITTI evaluation: all eleven ground-truth sequences 00-10 against a perturbed copy.
 
-    RAUMVO_SHARED_DATA=/work/shared/data python benchmarks/bench_eval.py [--passes 7] [--loop-reference]
+    RAUMVO_SHARED_DATA=../shared/data python benchmarks/bench_eval.py [--passes 7] [--loop-reference]
 
 For every alignment, times ``raumvo_jax.eval.evaluate`` on the 23,201 frames of
 00-10 held in memory (file reading timed separately), median over passes.

@@ -1,6 +1,6 @@
 """Cross-check with evo (PyPI): evo reads the KITTI and TUM files we write and reports our ATE.
 
-    RAUMVO_SHARED_DATA=/work/shared/data python benchmarks/evo_crosscheck.py --evo-python /work/tmp/eval/venv/bin/python
+    RAUMVO_SHARED_DATA=../shared/data python benchmarks/evo_crosscheck.py --evo-python PATH/TO/evo-venv/bin/python
 
 evo is not a dependency of the project: it runs in its own interpreter
 (``--evo-python``, a venv with ``pip install evo``), as a subprocess that reads

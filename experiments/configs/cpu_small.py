@@ -14,7 +14,7 @@ def get_config() -> dict:
                            log_every=2)
     # lr 2e-4 without auto-masking drove every depth to max_depth within 30 steps (disparity
     # saturated at 0, identity warps); with the paper's 1e-4 and Monodepth2's auto-mask the mean
-    # depth grew far slower (0.2 m -> 1.6 m in the first 24 steps). See /work/notes/issue-7.md.
+    # depth grew far slower (0.2 m -> 1.6 m in the first 24 steps). See docs/notes/issue-7.md.
     config["optim"].update(learning_rate=1e-4, plateau_patience=4)
     config["loss"].update(automask=True)
     config["eval"].update(stride=1, max_frames=None, batch_size=16)  # whole sequences: t_err needs 100 m segments
