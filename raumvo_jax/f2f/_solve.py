@@ -74,7 +74,6 @@ _KERNEL_CONSTANT = {"huber": 1.345, "cauchy": 2.3849}
 _MAD_TO_SIGMA = 1.4826
 # Initial LM damping relative to the mean diagonal of J^T J (see _lm_solve).
 LAMBDA_0 = 1e-4
-_CHECKPOINTED = False
 
 
 class F2FResult(NamedTuple):
@@ -383,7 +382,7 @@ def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol):
     L = L * scale
     solver = _levenberg_marquardt(rtol, atol)
     if adjoint == "unrolled":
-        adj = optx.RecursiveCheckpointAdjoint() if _CHECKPOINTED else _UnrolledAdjoint()
+        adj = _UnrolledAdjoint()
     else:
         adj = optx.ImplicitAdjoint(linear_solver=lx.AutoLinearSolver(well_posed=False))
     sol = optx.least_squares(
@@ -515,8 +514,8 @@ def solve_f2f(
       adjoint: ``"implicit"`` (implicit function theorem at the solution,
         ``optx.ImplicitAdjoint`` with a least-squares linear solve, so a singular
         Hessian (pure rotation) stays finite; gradients w.r.t. ``R_init`` are zero
-        by design), ``"unrolled"`` (``optx.RecursiveCheckpointAdjoint`` through
-        the at most ``max_steps`` iterations: gradients also reach ``R_init``) or
+        by design), ``"unrolled"`` (reverse mode through the at most ``max_steps``
+        iterations, as ``optx.RecursiveCheckpointAdjoint`` but lowered to a bounded scan: gradients also reach ``R_init``) or
         ``"stop"`` (no gradient).
       max_steps: LM step limit per solve (per robust round); a solve that
         reaches it is not ``rotation_valid``, except under ``"unrolled"``,
