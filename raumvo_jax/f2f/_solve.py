@@ -340,7 +340,8 @@ class _UnrolledAdjoint(optx.AbstractAdjoint):
     The same derivative as ``optx.RecursiveCheckpointAdjoint`` (both
     differentiate the iterates), but equinox's ``kind="bounded"`` loop lowers
     to ``lax.scan`` with the steps past termination skipped, whose reverse mode
-    XLA compiles several times faster than the online-checkpointed loop. The
+    compiles with ~30% less CPU than the online-checkpointed loop (B=8, N=40,
+    3 steps: 37 s vs 51 s lower + compile on a loaded 2-core machine). The
     solve's state is a few dozen scalars, so storing every step costs nothing.
     """
 
