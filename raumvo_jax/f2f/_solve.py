@@ -74,7 +74,6 @@ _KERNEL_CONSTANT = {"huber": 1.345, "cauchy": 2.3849}
 _MAD_TO_SIGMA = 1.4826
 # Initial LM damping relative to the mean diagonal of J^T J (see _lm_solve).
 LAMBDA_0 = 1e-4
-_CHECKPOINTED = False
 
 
 class F2FResult(NamedTuple):
@@ -341,7 +340,8 @@ class _UnrolledAdjoint(optx.AbstractAdjoint):
     The same derivative as ``optx.RecursiveCheckpointAdjoint`` (both
     differentiate the iterates), but equinox's ``kind="bounded"`` loop lowers
     to ``lax.scan`` with the steps past termination skipped, whose reverse mode
-    XLA compiles several times faster than the online-checkpointed loop. The
+    compiles with ~30% less CPU than the online-checkpointed loop (B=8, N=40,
+    3 steps: 37 s vs 51 s lower + compile on a loaded 2-core machine). The
     solve's state is a few dozen scalars, so storing every step costs nothing.
     """
 
@@ -383,7 +383,7 @@ def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol):
     L = L * scale
     solver = _levenberg_marquardt(rtol, atol)
     if adjoint == "unrolled":
-        adj = optx.RecursiveCheckpointAdjoint() if _CHECKPOINTED else _UnrolledAdjoint()
+        adj = _UnrolledAdjoint()
     else:
         adj = optx.ImplicitAdjoint(linear_solver=lx.AutoLinearSolver(well_posed=False))
     sol = optx.least_squares(
@@ -515,8 +515,8 @@ def solve_f2f(
       adjoint: ``"implicit"`` (implicit function theorem at the solution,
         ``optx.ImplicitAdjoint`` with a least-squares linear solve, so a singular
         Hessian (pure rotation) stays finite; gradients w.r.t. ``R_init`` are zero
-        by design), ``"unrolled"`` (``optx.RecursiveCheckpointAdjoint`` through
-        the at most ``max_steps`` iterations: gradients also reach ``R_init``) or
+        by design), ``"unrolled"`` (reverse mode through the at most ``max_steps``
+        iterations, as ``optx.RecursiveCheckpointAdjoint`` but lowered to a bounded scan: gradients also reach ``R_init``) or
         ``"stop"`` (no gradient).
       max_steps: LM step limit per solve (per robust round); a solve that
         reaches it is not ``rotation_valid``, except under ``"unrolled"``,
