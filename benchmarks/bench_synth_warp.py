@@ -17,7 +17,6 @@ import os
 import sys
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
@@ -25,7 +24,6 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from raumvo_jax.data import synthetic as syn  # noqa: E402
 from raumvo_jax.data.textures import build_atlas  # noqa: E402
 from raumvo_jax.geometry import se3  # noqa: E402
-from raumvo_jax.warping import inverse_warp  # noqa: E402
 
 
 def main() -> int:
@@ -46,13 +44,7 @@ def main() -> int:
         It, Dt = r.render(traj.T_world_cam[t])
         Is, Ds = r.render(traj.T_world_cam[t + 1])
         T_s_t = se3.relative(traj.T_world_cam[t + 1], traj.T_world_cam[t])
-        w = inverse_warp(jnp.asarray(Is[None]), jnp.asarray(Dt[None, ..., None]), jnp.asarray(T_s_t[None]),
-                         jnp.asarray(K[None]), source_depth=jnp.asarray(Ds[None, ..., None]), padding="zeros")
-        valid = np.asarray(w.valid[0, ..., 0]) & (Dt > 0)
-        proj = np.asarray(w.projected_depth[0, ..., 0])
-        comp = np.asarray(w.computed_depth[0, ..., 0])
-        visible = valid & (np.abs(proj - comp) < 0.02 * comp)
-        err = np.abs(np.asarray(w.image[0]) - It).mean(-1)
+        err, valid, visible = syn.view_synthesis_error(It, Dt, Is, Ds, T_s_t, K)
         rows.append({"t": t, "speed_mps": float(traj.speed[t]), "visible_fraction": float(visible.mean()),
                      "mae_visible": float(err[visible].mean()), "p99_visible": float(np.percentile(err[visible], 99)),
                      "mae_valid": float(err[valid].mean())})

@@ -3,7 +3,6 @@
 import json
 import os
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -11,7 +10,6 @@ from raumvo_jax.data import open_kitti_sequence, synthesize
 from raumvo_jax.data import synthetic as syn
 from raumvo_jax.data.textures import build_atlas
 from raumvo_jax.geometry import se3, so3
-from raumvo_jax.warping import inverse_warp
 
 
 @pytest.fixture(scope="module")
@@ -128,21 +126,15 @@ def test_view_synthesis_reproduces_frame(atlas, drive):
         Is, Ds = r.render(traj.T_world_cam[t + 1])
         assert traj.speed[t] > 2.0
         T_s_t = se3.relative(traj.T_world_cam[t + 1], traj.T_world_cam[t])
-        w = inverse_warp(jnp.asarray(Is[None]), jnp.asarray(Dt[None, ..., None]), jnp.asarray(T_s_t[None]),
-                         jnp.asarray(K[None]), source_depth=jnp.asarray(Ds[None, ..., None]), padding="zeros")
-        valid = np.asarray(w.valid[0, ..., 0]) & (Dt > 0)
-        proj = np.asarray(w.projected_depth[0, ..., 0])
-        comp = np.asarray(w.computed_depth[0, ..., 0])
-        visible = valid & (np.abs(proj - comp) < 0.02 * comp)  # not occluded in t+1
+        error, _, visible = syn.view_synthesis_error(It, Dt, Is, Ds, T_s_t, K)  # visible: not occluded in t+1
         assert visible.mean() > 0.5
-        err = np.abs(np.asarray(w.image[0]) - It).mean(-1)[visible].mean()
+        err = error[visible].mean()
         errors.append(err)
         # a wrong pose must fail: shift by 0.3 m sideways
         T_bad = T_s_t.copy()
         T_bad[0, 3] += 0.3
-        wb = inverse_warp(jnp.asarray(Is[None]), jnp.asarray(Dt[None, ..., None]), jnp.asarray(T_bad[None]),
-                          jnp.asarray(K[None]), padding="zeros")
-        bad = np.abs(np.asarray(wb.image[0]) - It).mean(-1)[visible & np.asarray(wb.valid[0, ..., 0])].mean()
+        error_bad, valid_bad, _ = syn.view_synthesis_error(It, Dt, Is, Ds, T_bad, K)
+        bad = error_bad[visible & valid_bad].mean()
         assert bad > 2 * err
     assert max(errors) < 0.02, errors
 
