@@ -12,6 +12,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workdir", required=True, help="run folder: config.json, metrics, checkpoints (resumed)")
     parser.add_argument("--overwrite", action="store_true", help="replace a run made with another config")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--distributed", action="store_true",
+                        help="one of several processes (hosts) of one run: jax.distributed.initialize() with "
+                             "JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID or the cluster's settings")
     parser.set_defaults(overrides=[])
     parser.epilog = "Config overrides: --config.KEY=VALUE (e.g. --config.train.batch_size=8), any number."
     # argparse cannot declare '--config.*' options: collect them from the unknown arguments.
@@ -33,7 +36,14 @@ def run(args) -> int:
     from raumvo_jax.train.loop import plot_run, train
 
     config = apply_overrides(load_config(args.config), args.overrides)
+    if args.distributed:
+        from raumvo_jax.train import distributed
+
+        distributed.initialize()
     summary = train(config, args.data, args.workdir, overwrite=args.overwrite, progress=not args.no_progress)
-    summary["plots"] = plot_run(args.workdir)
-    print(json.dumps(summary))
+    from raumvo_jax.train.distributed import is_primary
+
+    if is_primary():
+        summary["plots"] = plot_run(args.workdir)
+        print(json.dumps(summary))
     return 0

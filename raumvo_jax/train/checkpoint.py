@@ -27,6 +27,7 @@ import jax
 import orbax.checkpoint as ocp
 
 from raumvo_jax._atomic import atomic_write_json
+from raumvo_jax.train.distributed import host_value
 from raumvo_jax.train.state import TrainState
 
 __all__ = ["CHECKPOINT_KINDS", "state_to_tree", "tree_to_state", "save_checkpoint", "restore_checkpoint",
@@ -54,7 +55,7 @@ def _manager(run_dir, kind: str) -> ocp.CheckpointManager:
 
 def save_checkpoint(run_dir, kind: str, state: TrainState, meta: dict) -> None:
     """Write ``state`` and ``meta`` as checkpoint ``kind`` at ``state.step`` (orbax writes atomically)."""
-    step = int(jax.device_get(state.step))
+    step = int(host_value(state.step))
     with _manager(run_dir, kind) as manager:
         manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state_to_tree(state)),
                                                    meta=ocp.args.JsonSave(meta)), force=True)

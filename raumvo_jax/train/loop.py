@@ -30,6 +30,7 @@ import numpy as np
 
 from raumvo_jax._atomic import atomic_write_text
 from raumvo_jax.train.checkpoint import (latest_step, restore_checkpoint, save_checkpoint, write_json_atomic)
+from raumvo_jax.train import distributed
 from raumvo_jax.train.config import config_to_json, flatten
 from raumvo_jax.train.state import create_train_state, learning_rate, set_learning_rate
 from raumvo_jax.train.step import make_mesh, make_train_step, replicate, shard_batch
@@ -215,7 +216,7 @@ def _truncate_log(path: pathlib.Path, key: str, last: int) -> None:
 
 
 def _scalars(metrics) -> dict:
-    return {k: float(v) for k, v in jax.device_get(metrics).items()}
+    return {k: float(v) for k, v in distributed.host_value(metrics).items()}
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -239,11 +240,18 @@ def train(config: dict, data_root, workdir, *, overwrite: bool = False, stop_aft
     if int(train_cfg["batch_size"]) % mesh.devices.size:
         raise TrainingError(f"config train.batch_size {train_cfg['batch_size']} does not divide over "
                             f"{mesh.devices.size} devices")
-    resume = _prepare_workdir(workdir, config, overwrite)
+    primary = distributed.is_primary()
+    if primary:  # one writer of config.json and the logs; the other processes wait for it
+        resume = _prepare_workdir(workdir, config, overwrite)
+    distributed.barrier("raumvo_prepare_workdir")
+    if not primary:
+        resume = latest_step(workdir, "latest") is not None
+    progress = progress and primary
 
-    loader = TripletLoader(sequences, batch_size=int(train_cfg["batch_size"]),
+    loader = TripletLoader(sequences, batch_size=distributed.process_batch_size(int(train_cfg["batch_size"])),
                            image_size=tuple(config["data"]["image_size"]),
-                           samples_per_epoch=int(train_cfg["samples_per_epoch"]), seed=int(config["seed"]),
+                           samples_per_epoch=distributed.process_batch_size(int(train_cfg["samples_per_epoch"])),
+                           seed=distributed.process_seed(int(config["seed"])),
                            augment=bool(config["data"]["augment"]), flip=bool(config["data"]["flip"]),
                            matches=caches, max_matches=int(config["data"]["max_matches"]),
                            confidence_threshold=float(config["data"]["match_threshold"]),
@@ -254,14 +262,19 @@ def train(config: dict, data_root, workdir, *, overwrite: bool = False, stop_aft
             "best": {"simple_mono_vo": None, "raumvo": None}, "epoch_sums": {}, "epoch_steps": 0}
     if resume:
         state, meta = restore_checkpoint(workdir, "latest", state)
-        loader.load_state_dict(meta["loader"])
-        _truncate_log(workdir / "metrics_steps.jsonl", "step", int(state.step))
-        _truncate_log(workdir / "metrics_epochs.jsonl", "epoch", int(meta["epoch"]) - 1)
+        saved = meta["loader"]
+        if jax.process_count() > 1:  # the primary's state: epoch and position are common, the seed is ours
+            saved = {**saved, "sampler": {**saved["sampler"], "seed": loader.sampler.seed}}
+        loader.load_state_dict(saved)
+        if primary:
+            _truncate_log(workdir / "metrics_steps.jsonl", "step", int(state.step))
+            _truncate_log(workdir / "metrics_epochs.jsonl", "epoch", int(meta["epoch"]) - 1)
+        distributed.barrier("raumvo_truncate_logs")
     state = replicate(state, mesh)
     steps = {}
     eval_frames = _EvalFrames(eval_sequences, tuple(config["data"]["image_size"]), config["eval"]["max_frames"])
-    steps_log = open(workdir / "metrics_steps.jsonl", "a")
-    epochs_log = open(workdir / "metrics_epochs.jsonl", "a")
+    steps_log = open(workdir / "metrics_steps.jsonl" if primary else os.devnull, "a")
+    epochs_log = open(workdir / "metrics_epochs.jsonl" if primary else os.devnull, "a")
     done_here = 0
     stopped = False
     bar = None
@@ -286,10 +299,10 @@ def train(config: dict, data_root, workdir, *, overwrite: bool = False, stop_aft
                 for k, v in scalars.items():
                     sums[k] = sums.get(k, 0.0) + v
                 meta["epoch_steps"] = int(meta["epoch_steps"]) + 1
-                step = int(jax.device_get(state.step))
+                step = int(distributed.host_value(state.step))
                 if scalars["skipped"]:
                     print(f"step {step}: non-finite loss or gradient, update skipped "
-                          f"({int(jax.device_get(state.num_skipped))} so far)", flush=True)
+                          f"({int(distributed.host_value(state.num_skipped))} so far)", flush=True)
                 if step % int(train_cfg["log_every"]) == 0 or scalars["skipped"]:
                     steps_log.write(json.dumps({"step": step, "epoch": epoch, "phase": phase, **scalars}) + "\n")
                     steps_log.flush()
@@ -308,7 +321,7 @@ def train(config: dict, data_root, workdir, *, overwrite: bool = False, stop_aft
             # ---- end of epoch
             n = max(int(meta["epoch_steps"]), 1)
             means = {k: v / n for k, v in sums.items()}
-            record = {"epoch": epoch, "phase": phase, "step": int(jax.device_get(state.step)),
+            record = {"epoch": epoch, "phase": phase, "step": int(distributed.host_value(state.step)),
                       "learning_rate": learning_rate(state), **{f"train_{k}": v for k, v in means.items()}}
             # learning-rate plateau on the epoch's mean total loss
             plateau = meta["plateau"]
@@ -318,20 +331,24 @@ def train(config: dict, data_root, workdir, *, overwrite: bool = False, stop_aft
                 plateau["bad_epochs"] += 1
                 if plateau["bad_epochs"] >= int(optim_cfg["plateau_patience"]):
                     state = set_learning_rate(state, learning_rate(state) * float(optim_cfg["plateau_factor"]))
+                    state = replicate(state, mesh)  # the new learning rate onto every device
                     plateau["bad_epochs"] = 0
                     record["learning_rate_halved"] = True
             # odometry on the training sequences
             if (epoch + 1) % int(config["eval"]["every"]) == 0 or epoch + 1 == int(train_cfg["max_epochs"]):
-                host = jax.device_get(state)
-                model = model_from_state(config, host.params, host.batch_stats)
-                use_f2f = phase == 2 and caches is not None
-                by_name = None if caches is None else {s.name: c for s, c in zip(sequences, caches)}
-                evaluation = evaluate_odometry(model, eval_frames, config, by_name, use_f2f=use_f2f)
-                if use_f2f:
-                    record["eval_network"] = evaluate_odometry(model, eval_frames, config)
-                record["eval"] = evaluation
+                evaluation, t_err = {}, None
+                if primary:  # the other processes take the primary's verdict (one evaluation)
+                    host = distributed.host_value(state)
+                    model = model_from_state(config, host.params, host.batch_stats)
+                    use_f2f = phase == 2 and caches is not None
+                    by_name = None if caches is None else {s.name: c for s, c in zip(sequences, caches)}
+                    evaluation = evaluate_odometry(model, eval_frames, config, by_name, use_f2f=use_f2f)
+                    if use_f2f:
+                        record["eval_network"] = evaluate_odometry(model, eval_frames, config)
+                    record["eval"] = evaluation
+                    t_err = evaluation["t_err"] if evaluation["t_err"] is not None else evaluation["ate"]
+                t_err = distributed.broadcast_from_primary(t_err)
                 kind = "simple_mono_vo" if phase == 1 else "raumvo"
-                t_err = evaluation["t_err"] if evaluation["t_err"] is not None else evaluation["ate"]
                 best = meta["best"][kind]
                 if t_err is not None and math.isfinite(t_err) and (best is None or t_err < best):
                     meta["best"][kind] = t_err
@@ -370,8 +387,8 @@ def train(config: dict, data_root, workdir, *, overwrite: bool = False, stop_aft
         steps_log.close()
         epochs_log.close()
         loader.close()
-    return {"epoch": int(meta["epoch"]), "step": int(jax.device_get(state.step)), "phase": int(meta["phase"]),
-            "best": meta["best"], "num_skipped": int(jax.device_get(state.num_skipped)), "workdir": os.fspath(workdir)}
+    return {"epoch": int(meta["epoch"]), "step": int(distributed.host_value(state.step)), "phase": int(meta["phase"]),
+            "best": meta["best"], "num_skipped": int(distributed.host_value(state.num_skipped)), "workdir": os.fspath(workdir)}
 
 
 # ----------------------------------------------------------------------------- plots

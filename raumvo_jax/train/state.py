@@ -159,7 +159,9 @@ def host_init(abstract_variables, rng, stream: int):
 
 
 def learning_rate(state: TrainState) -> float:
-    return float(state.opt_state.hyperparams["learning_rate"])
+    from raumvo_jax.train.distributed import host_value
+
+    return float(host_value(state.opt_state.hyperparams["learning_rate"]))
 
 
 def set_learning_rate(state: TrainState, value: float) -> TrainState:

@@ -17,8 +17,9 @@ docs/INTERFACES.md ("Training batches"). One step:
    ``num_skipped`` grows by one (``metrics["skipped"]`` is 1).
 
 Data parallel: call :func:`shard_batch` / :func:`replicate` (a ``jax.sharding``
-mesh over the local devices, batch split on axis 0) and the same jitted step
-runs on all devices with BatchNorm statistics over the global batch.
+mesh over all devices, batch split on axis 0) and the same jitted step runs on
+all devices with BatchNorm statistics over the global batch; over several
+processes (hosts) see :mod:`raumvo_jax.train.distributed`.
 """
 
 from __future__ import annotations
@@ -199,24 +200,49 @@ def _make_train_step(config: dict, phase: int, jit: bool):
 
 
 def make_mesh(devices=None) -> Mesh:
-    """A 1-D ``("data",)`` mesh over the given (default: all local) devices."""
-    devices = np.asarray(jax.local_devices() if devices is None else devices)
+    """A 1-D ``("data",)`` mesh over the given devices (default: ``jax.devices()``, every
+    device of every process: the local ones in a single-process run)."""
+    devices = np.asarray(jax.devices() if devices is None else devices)
     return Mesh(devices, ("data",))
 
 
 def shard_batch(batch: dict, mesh: Mesh) -> dict:
-    """Put a host batch on the mesh, split along axis 0 (B must divide by the device count)."""
-    n = mesh.devices.size
+    """Put this process's part of a batch on the mesh, split along axis 0.
+
+    Single process: ``batch`` is the global batch (B must divide by the device count).
+    Several processes (:mod:`raumvo_jax.train.distributed`): ``batch`` is this process's
+    ``B / process_count`` rows and the global array is assembled from every process's part
+    (``jax.make_array_from_process_local_data``: no data crosses hosts).
+    """
+    local = [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
     out = {}
     for key, value in batch.items():
         value = np.asarray(value)
-        if value.shape[0] % n:
-            raise ValueError(f"batch size {value.shape[0]} does not divide over {n} devices")
-        spec = PartitionSpec("data", *([None] * (value.ndim - 1)))
-        out[key] = jax.device_put(value, NamedSharding(mesh, spec))
+        if value.shape[0] % len(local):
+            raise ValueError(f"batch size {value.shape[0]} does not divide over {len(local)} devices")
+        sharding = NamedSharding(mesh, PartitionSpec("data", *([None] * (value.ndim - 1))))
+        if jax.process_count() == 1:
+            out[key] = jax.device_put(value, sharding)
+        else:
+            out[key] = jax.make_array_from_process_local_data(sharding, value)
     return out
 
 
 def replicate(tree, mesh: Mesh):
-    """Copy a pytree (a train state) to every device of the mesh."""
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+    """Copy a pytree (a train state) to every device of the mesh.
+
+    Over several processes every process must pass the same values (a state created from
+    the same seed, or restored from the same checkpoint); each places its own devices' copies.
+    """
+    sharding = NamedSharding(mesh, PartitionSpec())
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+    from raumvo_jax.train.distributed import host_value
+
+    def one(x):
+        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(one(jax.random.key_data(x)), impl=jax.random.key_impl(x))
+        value = np.asarray(host_value(x))
+        return jax.make_array_from_callback(value.shape, sharding, lambda index: value[index])
+
+    return jax.tree_util.tree_map(one, tree)
