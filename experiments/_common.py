@@ -5,7 +5,8 @@ An experiment script defines a ``CONFIG`` dict and a ``main(argv=None) -> dict``
 in order, :func:`parse_args`, :func:`prepare` (the synthetic world, its matches and a small
 trained model, cached under ``--work``; or ``--kitti ROOT`` with ``--checkpoint``),
 :func:`run_modes` / :func:`score`, :func:`write_table`, :func:`plot_trajectories` and
-:func:`report`.
+:func:`report`. The scripts whose result is one table of odometry settings hand all of it to
+:func:`run_table_experiment`.
 
 Tables are rows ``{"method", "metric", "source", <column>: value}``: ``source`` is ``ours``
 or ``paper`` (the published numbers of ``paper_numbers``, shown beside ours when the run is
@@ -16,11 +17,9 @@ comparable to KITTI's).
 from __future__ import annotations
 
 import argparse
-import copy
 import csv
 import dataclasses
 import io
-import json
 import os
 import pathlib
 import sys
@@ -36,6 +35,7 @@ if str(HERE) not in sys.path:
 import paper_numbers  # noqa: E402
 
 from raumvo_jax import odometry  # noqa: E402
+from raumvo_jax._atomic import atomic_write_json  # noqa: E402
 from raumvo_jax.odometry import atomic_write_text  # noqa: E402
 
 METRICS = paper_numbers.METRICS
@@ -83,12 +83,19 @@ def parse_args(name: str, description: str, config: dict, argv=None) -> argparse
     p.add_argument("--seqs", nargs="+", default=None, help="sequences to evaluate (default: the config's)")
     p.add_argument("--world", default=config.get("world", "cpu_small"), choices=sorted(WORLDS),
                    help="synthetic world and training setting when no --kitti is given")
+    p.add_argument("--world-root", default=None,
+                   help="a synthetic world already rendered and matched (`raumvo synth`, `raumvo match`) instead of "
+                        "--world; needs --checkpoint; evaluates its test split unless --seqs")
     p.add_argument("--out", default=None, help=f"results folder (default results/{name})")
     p.add_argument("--work", default=None, help="cache of the synthetic world and model (default results/_work)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.kitti and not args.checkpoint and config.get("needs_checkpoint", True):
         p.error("--kitti needs --checkpoint (a model trained on KITTI by `raumvo train`)")
+    if args.world_root and args.kitti:
+        p.error("--world-root and --kitti exclude each other")
+    if args.world_root and not args.checkpoint and config.get("needs_checkpoint", True):
+        p.error("--world-root needs --checkpoint (a model trained on that world by `raumvo train`)")
     args.out = pathlib.Path(args.out or REPO / "results" / name)
     args.work = pathlib.Path(args.work or REPO / "results" / "_work")
     return args
@@ -271,22 +278,56 @@ def write_table(out: pathlib.Path, stem: str, title: str, columns, rows, block=N
 
 def write_json(out: pathlib.Path, stem: str, payload: dict) -> str:
     path = out / f"{stem}.json"
-    atomic_write_text(path, json.dumps(payload, indent=2, default=_json_default) + "\n")
+    atomic_write_json(path, payload, sort_keys=False)
     return str(path)
-
-
-def _json_default(x):
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(type(x).__name__)
 
 
 def report(name: str, paths, started: float) -> None:
     print(f"{name}: done in {time.time() - started:.0f} s; results:")
     for p in paths:
         print(f"  {p}")
+
+
+def write_scores_table(setup: Setup, stem: str, title: str, scores: dict[str, dict], labels, paper_table: dict,
+                       paper_rows: dict[str, str], metrics=METRICS) -> list[str]:
+    """The experiment's main table: one block of rows per label of ours (in ``labels``
+    order), then the paper's rows of ``paper_table`` named by ``paper_rows`` (beside ours on
+    KITTI, as their own block on the synthetic world: :func:`paper_rows_for`)."""
+    columns = columns_for(setup)
+    rows = [r for label in labels for r in rows_from_evaluation(label, scores[label], columns, metrics)]
+    inline, block = paper_rows_for(setup, paper_table, paper_rows, metrics)
+    return write_table(setup.out, stem, title, columns, rows + inline, block=block)
+
+
+def run_table_experiment(name: str, description: str, config: dict, paper_table: dict, title: str, argv=None, *,
+                         extra_tables=None) -> dict:
+    """The whole of an experiment that compares odometry settings in one table.
+
+    parse ``argv`` -> :func:`prepare` -> :func:`run_modes` over ``config["runs"]`` -> score
+    (7-DoF) -> ``results/NAME/NAME.{md,csv}`` with the paper's rows ``config["paper_rows"]``
+    of ``paper_table`` -> ``extra_tables(setup, results) -> [paths]`` (optional, e.g. solver
+    diagnostics) -> one trajectory PNG per sequence -> ``NAME.json`` -> the printed list of
+    paths. ``title`` may hold ``{where}`` ("synthetic world" or "KITTI"); ``config`` may name
+    ``"metrics"`` (default: all of :data:`METRICS`).
+
+    Returns ``{"scores": {label: evaluate dict}, "paths": [...], "results": {label: {seq:
+    OdometryResult}}}``.
+    """
+    started = time.time()
+    args = parse_args(name, description, config, argv)
+    setup = prepare(args, config, kitti_sequences=config["kitti_sequences"])
+    results = run_modes(setup, config["runs"])
+    scores = score_runs(setup, results)
+    where = "synthetic world" if setup.synthetic else "KITTI"
+    paths = write_scores_table(setup, name, title.format(where=where), scores, config["runs"], paper_table,
+                               config["paper_rows"], config.get("metrics", METRICS))
+    if extra_tables is not None:
+        paths += extra_tables(setup, results)
+    paths += plot_trajectories(setup, {label: {k: r.T_w_cam for k, r in res.items()} for label, res in results.items()},
+                               name)
+    paths.append(write_json(setup.out, name, {"scores": scores, "runs": config["runs"], "fallbacks": fallbacks(results)}))
+    report(name, paths, started)
+    return {"scores": scores, "paths": paths, "results": results}
 
 
 def fallbacks(results: dict[str, dict[str, odometry.OdometryResult]]) -> dict:
@@ -301,7 +342,9 @@ def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkp
 
     ``--kitti ROOT``: sequences (default ``kitti_sequences``), their ground truth
     (``ROOT/poses/NN.txt``), match caches (``ROOT/matches/NN.npz``, needed by the F2F / PnP
-    modes) and ``--checkpoint``. Otherwise the synthetic world named by ``--world``:
+    modes) and ``--checkpoint``. ``--world-root ROOT``: a synthetic world rendered and matched
+    beforehand (its test split, or ``--seqs``) with ``--checkpoint``. Otherwise the synthetic
+    world named by ``--world``:
     rendered, matched and a small model trained once into ``--work`` (reused by later runs
     and by the other scripts).
     """
@@ -321,6 +364,26 @@ def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkp
                      checkpoint=None if args.checkpoint is None else os.fspath(args.checkpoint),
                      matches=os.path.join(root, "matches"), synthetic=False, out=args.out, work=args.work,
                      progress=progress, train_sequences=list(paper_numbers.SEQUENCES[:9]))
+    if getattr(args, "world_root", None):
+        from raumvo_jax.data import split_names
+
+        root = os.fspath(args.world_root)
+        if not os.path.isfile(os.path.join(root, "synth.json")):
+            raise FileNotFoundError(f"--world-root {root}: no synth.json (not a world of `raumvo synth`)")
+        seqs = list(args.seqs or split_names(root, "test"))
+        gt = {}
+        for name in seqs:
+            path = os.path.join(root, "poses", f"{name}.txt")
+            if not os.path.isfile(path):
+                raise FileNotFoundError(f"--world-root {root}: no ground truth {path} for sequence {name}")
+            gt[name] = read_kitti_poses(path)
+        from raumvo_jax.train.checkpoint import read_run_config
+
+        checkpoint = None if args.checkpoint is None else os.fspath(args.checkpoint)
+        size = tuple(read_run_config(checkpoint)["data"]["image_size"]) if checkpoint else (640, 192)
+        return Setup(root=root, sequences=seqs, ground_truth=gt, checkpoint=checkpoint,
+                     matches=os.path.join(root, "matches"), synthetic=True, out=args.out, work=args.work,
+                     progress=progress, image_size=size, train_sequences=split_names(root, "train"))
     world = WORLDS[args.world]
     root, checkpoint = prepare_synthetic(args.work / args.world, world, progress=progress,
                                          checkpoint=args.checkpoint, need_checkpoint=need_checkpoint)

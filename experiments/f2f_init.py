@@ -10,8 +10,6 @@ mean number of steps for each start.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 import _common
@@ -29,17 +27,8 @@ CONFIG = {
 }
 
 
-def main(argv=None, config=CONFIG) -> dict:
-    started = time.time()
-    args = _common.parse_args("f2f_init", __doc__.splitlines()[0], config, argv)
-    setup = _common.prepare(args, config, kitti_sequences=config["kitti_sequences"])
-    results = _common.run_modes(setup, config["runs"])
-    scores = _common.score_runs(setup, results)
-    columns = _common.columns_for(setup)
-    rows = [r for label in config["runs"] for r in _common.rows_from_evaluation(label, scores[label], columns)]
-    inline, block = _common.paper_rows_for(setup, paper_numbers.TABLE_ROTATION_INIT, config["paper_rows"])
-    paths = _common.write_table(setup.out, "f2f_init", "F2F initialisation", columns, rows + inline, block=block)
-    # How often each start failed (fell back to the network) and how long the solves took.
+def solver_table(setup, results) -> list[str]:
+    """How often each start failed (fell back to the network) and how long the solves took."""
     diag_rows = []
     for label, per_seq in results.items():
         for metric, fn in (("f2f_failed_pct", lambda d: 100.0 * np.mean(~d.f2f_success)),
@@ -48,14 +37,13 @@ def main(argv=None, config=CONFIG) -> dict:
             for name, res in per_seq.items():
                 row[name] = fn(res.diagnostics)
             diag_rows.append(row)
-    paths += _common.write_table(setup.out, "f2f_init_solver", "F2F failures and steps per start",
-                                 list(setup.sequences), diag_rows)
-    paths += _common.plot_trajectories(setup, {label: {k: r.T_w_cam for k, r in res.items()}
-                                               for label, res in results.items()}, "f2f_init")
-    paths.append(_common.write_json(setup.out, "f2f_init", {"scores": scores, "fallbacks": _common.fallbacks(results)}))
-    _common.report("f2f_init", paths, started)
-    return {"scores": scores, "paths": paths}
+    return _common.write_table(setup.out, "f2f_init_solver", "F2F failures and steps per start",
+                               list(setup.sequences), diag_rows)
 
+
+def main(argv=None, config=CONFIG) -> dict:
+    return _common.run_table_experiment("f2f_init", __doc__.splitlines()[0], config, paper_numbers.TABLE_ROTATION_INIT,
+                                        "F2F initialisation", argv, extra_tables=solver_table)
 
 if __name__ == "__main__":
     main()

@@ -41,13 +41,9 @@ def main(argv=None, config=CONFIG) -> dict:
             T_rel_gt = se3.relative_consecutive(gt[: res.T_w_cam.shape[0]])
             trajectories[label][name] = odometry.chain(odometry.substitute_ground_truth(res.T_rel, T_rel_gt, part))
     scores = {label: _common.score(setup, tr) for label, tr in trajectories.items()}
-    columns = _common.columns_for(setup)
-    rows = [r for label in config["rows"] for r in _common.rows_from_evaluation(label, scores[label], columns)]
-    printed = {"Simple-Mono-VO": "Simple-Mono-VO", "Ground-truth translation": "Ground-truth translation",
-               "Ground-truth rotation": "Ground-truth rotation"}
-    inline, block = _common.paper_rows_for(setup, paper_numbers.TABLE_GT_TEST, printed)
-    paths = _common.write_table(setup.out, "gt_substitution", "Ground truth substituted into Simple-Mono-VO",
-                                columns, rows + inline, block=block)
+    printed = {label: label for label in config["rows"]}
+    paths = _common.write_scores_table(setup, "gt_substitution", "Ground truth substituted into Simple-Mono-VO", scores,
+                                       config["rows"], paper_numbers.TABLE_GT_TEST, printed)
     paths += _common.plot_trajectories(setup, trajectories, "gt_substitution")
     paths.append(_common.write_json(setup.out, "gt_substitution", {"scores": scores}))
     _common.report("gt_substitution", paths, started)

@@ -11,8 +11,6 @@ rotation loss).
 
 from __future__ import annotations
 
-import time
-
 import _common
 import paper_numbers
 
@@ -31,22 +29,8 @@ CONFIG = {
 
 
 def main(argv=None, config=CONFIG) -> dict:
-    started = time.time()
-    args = _common.parse_args("pnp_vs_posenet", __doc__.splitlines()[0], config, argv)
-    setup = _common.prepare(args, config, kitti_sequences=config["kitti_sequences"])
-    results = _common.run_modes(setup, config["runs"])
-    scores = _common.score_runs(setup, results)
-    columns = _common.columns_for(setup)
-    rows = [r for label in config["runs"] for r in _common.rows_from_evaluation(label, scores[label], columns)]
-    inline, block = _common.paper_rows_for(setup, paper_numbers.TABLE_PNP, config["paper_rows"])
-    paths = _common.write_table(setup.out, "pnp_vs_posenet", "PnP vs pose network", columns, rows + inline, block=block)
-    paths += _common.plot_trajectories(setup, {label: {k: r.T_w_cam for k, r in res.items()}
-                                               for label, res in results.items()}, "pnp_vs_posenet")
-    paths.append(_common.write_json(setup.out, "pnp_vs_posenet",
-                                    {"scores": scores, "fallbacks": _common.fallbacks(results)}))
-    _common.report("pnp_vs_posenet", paths, started)
-    return {"scores": scores, "paths": paths}
-
+    return _common.run_table_experiment("pnp_vs_posenet", __doc__.splitlines()[0], config, paper_numbers.TABLE_PNP,
+                                        "PnP vs pose network", argv)
 
 if __name__ == "__main__":
     main()

@@ -12,8 +12,6 @@ A second table gives how often each scaled translation was accepted (paper: 93-9
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 import _common
@@ -33,35 +31,25 @@ CONFIG = {
 }
 
 
-def main(argv=None, config=CONFIG) -> dict:
-    started = time.time()
-    args = _common.parse_args("scale_alignment", __doc__.splitlines()[0], config, argv)
-    setup = _common.prepare(args, config, kitti_sequences=config["kitti_sequences"])
-    results = _common.run_modes(setup, config["runs"])
-    scores = _common.score_runs(setup, results)
-    columns = _common.columns_for(setup)
-    metrics = config["metrics"]
-    rows = [r for label in config["runs"] for r in _common.rows_from_evaluation(label, scores[label], columns, metrics)]
-    inline, block = _common.paper_rows_for(setup, paper_numbers.TABLE_SCALE_ALIGNMENT, config["paper_rows"], metrics)
-    paths = _common.write_table(setup.out, "scale_alignment", "Scale alignment", columns, rows + inline, block=block)
+def acceptance_table(setup, results) -> list[str]:
+    """How often each scaled translation was accepted (the rest fell back to the pose network)."""
     accepted = []
     for label, per_seq in results.items():
-        if config["runs"][label]["mode"] != "scale_aligned":
+        if any(res.settings.mode != "scale_aligned" for res in per_seq.values()):
             continue
         row = {"method": label, "metric": "accepted_pct", "source": "ours"}
         for name, res in per_seq.items():
             row[name] = 100.0 * float(np.mean(res.diagnostics.translation_source != "pose_net"))
         accepted.append(row)
-    paths += _common.write_table(setup.out, "scale_alignment_accepted",
-                                 "Scaled translations accepted (%; the rest fell back to the pose network)",
-                                 list(setup.sequences), accepted)
-    paths += _common.plot_trajectories(setup, {label: {k: r.T_w_cam for k, r in res.items()}
-                                               for label, res in results.items()}, "scale_alignment")
-    paths.append(_common.write_json(setup.out, "scale_alignment",
-                                    {"scores": scores, "fallbacks": _common.fallbacks(results)}))
-    _common.report("scale_alignment", paths, started)
-    return {"scores": scores, "paths": paths}
+    return _common.write_table(setup.out, "scale_alignment_accepted",
+                               "Scaled translations accepted (%; the rest fell back to the pose network)",
+                               list(setup.sequences), accepted)
 
+
+def main(argv=None, config=CONFIG) -> dict:
+    return _common.run_table_experiment("scale_alignment", __doc__.splitlines()[0], config,
+                                        paper_numbers.TABLE_SCALE_ALIGNMENT, "Scale alignment", argv,
+                                        extra_tables=acceptance_table)
 
 if __name__ == "__main__":
     main()

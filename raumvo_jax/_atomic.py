@@ -13,7 +13,7 @@ import json
 import os
 import tempfile
 
-__all__ = ["atomic_path", "atomic_write_text", "atomic_write_json"]
+__all__ = ["atomic_path", "atomic_write_text", "atomic_write_json", "json_default"]
 
 
 @contextlib.contextmanager
@@ -45,7 +45,19 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
             f.write(text)
 
 
+def json_default(x):
+    """``json.dumps(default=...)`` for numpy scalars and arrays (as Python numbers and lists)."""
+    import numpy as np
+
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
 def atomic_write_json(path: str | os.PathLike, obj, **dump_kwargs) -> None:
-    """Write ``obj`` as indented, key-sorted JSON (plus a newline) to ``path`` atomically."""
-    kwargs = {"indent": 2, "sort_keys": True, **dump_kwargs}
+    """Write ``obj`` as indented, key-sorted JSON (plus a newline) to ``path`` atomically;
+    numpy scalars and arrays are written as numbers and lists (:func:`json_default`)."""
+    kwargs = {"indent": 2, "sort_keys": True, "default": json_default, **dump_kwargs}
     atomic_write_text(path, json.dumps(obj, **kwargs) + "\n")

@@ -19,13 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import shutil
 import time
 
-import numpy as np
-
+from raumvo_jax._atomic import atomic_write_json
 from raumvo_jax.cli import UserError
 
 # The demo's world and training: small enough for about 10 minutes on a 2-core CPU.
@@ -142,8 +140,7 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], train_minutes: 
     table_path = out / "table.md"
     odometry.atomic_write_text(table_path, table)
     metrics_path = out / "metrics.json"
-    odometry.atomic_write_text(metrics_path, json.dumps({"sequence": test_name, "metrics": metrics,
-                                                         "timings_s": timings}, indent=2, default=_jsonable) + "\n")
+    atomic_write_json(metrics_path, {"sequence": test_name, "metrics": metrics, "timings_s": timings}, sort_keys=False)
     plot_path = rv_eval.plot_trajectories(reference, aligned, out / "trajectories.png",
                                           title=f"synthetic sequence {test_name} (7-DoF aligned)")
     timings["score_s"] = time.perf_counter() - t0
@@ -234,9 +231,3 @@ def _config_path(name: str) -> pathlib.Path:
     raise FileNotFoundError(f"training config {name!r} not found (looked in experiments/configs/)")
 
 
-def _jsonable(x):
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(type(x).__name__)

@@ -99,3 +99,44 @@ def test_gradient_ablation_records_curves_and_final_errors(work, tmp_path):
     assert all(g >= 0 for g in curve["rotation_grad_pose"])
     assert (tmp_path / "f2f_grad_ablation_curves.png").stat().st_size > 0
     assert "ate" in {r["metric"] for r in _table(tmp_path / "f2f_grad_ablation.csv")}
+
+
+def test_kitti_mode_puts_the_papers_numbers_beside_ours(work, tmp_path):
+    """``--kitti ROOT --checkpoint RUN`` on a KITTI-layout root (the smoke world is one): the
+    published numbers share our columns, no separate block; bad inputs are named first."""
+    import _common
+
+    root, checkpoint = _common.prepare_synthetic(work / "smoke", _common.WORLDS["smoke"], progress=False)
+    main_table = __import__("main_table")
+    with pytest.raises(SystemExit):  # argparse: --kitti needs --checkpoint
+        main_table.main(["--kitti", root, "--out", str(tmp_path), "--no-progress"])
+    with pytest.raises(FileNotFoundError, match="42.txt"):
+        main_table.main(["--kitti", root, "--checkpoint", checkpoint, "--seqs", "42", "--out", str(tmp_path)])
+    result = main_table.main(["--kitti", root, "--checkpoint", checkpoint, "--seqs", "09", "--out", str(tmp_path),
+                              "--no-progress"])
+    rows = _table(tmp_path / "main_table.csv")
+    assert list(rows[0])[3:] == ["09"]  # one sequence: no averages
+    paper = {r["method"]: r for r in rows if r["source"] == "paper" and r["metric"] == "t_err"}
+    assert float(paper["RAUM-VO"]["09"]) == 2.927 and float(paper["VISO2"]["09"]) == 18.06
+    ours = [r for r in rows if r["source"] == "ours" and r["metric"] == "t_err"]
+    assert [r["method"] for r in ours] == ["Simple-Mono-VO", "RAUM-VO"]
+    text = (tmp_path / "main_table.md").read_text()
+    assert "KITTI" in text and "not comparable" not in text
+    assert result["scores"]["RAUM-VO"]["sequences"]["09"]["frames"] == 8
+
+
+def test_world_root_runs_on_a_world_rendered_beforehand(work, tmp_path):
+    """``--world-root ROOT --checkpoint RUN``: a world of `raumvo synth` + `raumvo match` and a
+    model of `raumvo train` (the learning check's), scored as a synthetic world."""
+    import _common
+
+    root, checkpoint = _common.prepare_synthetic(work / "smoke", _common.WORLDS["smoke"], progress=False)
+    gt_substitution = __import__("gt_substitution")
+    with pytest.raises(SystemExit):  # needs --checkpoint
+        gt_substitution.main(["--world-root", root, "--out", str(tmp_path), "--no-progress"])
+    with pytest.raises(FileNotFoundError, match="synth.json"):
+        gt_substitution.main(["--world-root", str(tmp_path), "--checkpoint", checkpoint, "--out", str(tmp_path)])
+    result = gt_substitution.main(["--world-root", root, "--checkpoint", checkpoint, "--out", str(tmp_path),
+                                   "--no-progress"])
+    assert list(result["scores"]["Simple-Mono-VO"]["sequences"]) == ["09"]  # the world's test split
+    assert "not comparable" in (tmp_path / "gt_substitution.md").read_text()

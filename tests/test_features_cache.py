@@ -9,14 +9,7 @@ import pytest
 
 from raumvo_jax import cli
 from raumvo_jax.features import build_match_cache, default_cache_path, get_matcher, load_match_cache, match_pair
-
-
-def texture(height, width, seed=0):
-    rng = np.random.default_rng(seed)
-    noise = rng.uniform(0, 1, (height, width)).astype(np.float32)
-    smooth = cv2.GaussianBlur(noise, (0, 0), 2.0)
-    smooth = (smooth - smooth.min()) / (smooth.max() - smooth.min())
-    return np.round(smooth * 255).astype(np.uint8)
+from test_features_sift import texture
 
 
 def make_sequence(root, name="00", frames=5, size=(128, 96), blank=()):
