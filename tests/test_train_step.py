@@ -109,3 +109,39 @@ def test_bad_batch_names_the_key(setup):
     state = create_train_state(jax.random.key(0), config)
     with pytest.raises(ValueError, match="keypoints_a"):
         step(state, {k: v for k, v in batch.items() if k != "keypoints_a"})
+
+
+def test_f2f_rotation_supervises_pure_rotation_pairs():
+    """The rotation loss's mask is F2F's rotation_valid: a pair turning on the spot (no
+    translation, so F2F's strict `success` is False) is supervised with F2F's rotation."""
+    from raumvo_jax.f2f.synthetic import make_two_view_scenes
+    from raumvo_jax.geometry import so3
+    from raumvo_jax.losses import rotation_loss
+    from raumvo_jax.train.step import _f2f_rotation
+
+    config = load_config(CONFIGS / "paper.py")
+    # From the identity, this turning pair converges in 21 LM steps (one more than the paper
+    # config's 20; a solve that hits max_steps is not rotation_valid): give the solve room,
+    # the test is about the mask, not the step budget.
+    config["f2f"]["max_steps"] = 50
+    rng = np.random.default_rng(11)
+    n = 64
+    turning = make_two_view_scenes(1, n, rng=rng, noise_px=0.3, motion="rotation", max_angle_deg=8.0)  # 1.03 deg
+    driving = make_two_view_scenes(1, n, rng=rng, noise_px=0.3, motion="car", max_angle_deg=3.0)
+    scenes = (turning, driving)  # pair 0 of the triplet turns on the spot, pair 1 drives forward
+    batch = {"K": turning.K.astype(np.float32),
+             "keypoints_a": np.stack([s.keypoints_a for s in scenes], 1).astype(np.float32),
+             "keypoints_b": np.stack([s.keypoints_b for s in scenes], 1).astype(np.float32),
+             "match_weights": np.ones((1, 2, n), np.float32)}
+    omega_gt = np.stack([so3.log(s.R_a_b[0]) for s in scenes])[None]  # (1, 2, 3)
+    omega_net = np.zeros((1, 2, 3), np.float32)  # the pose network says "no rotation"
+    log_rotation, supervised = jax.jit(lambda b, w: _f2f_rotation(b, w, config["f2f"]))(
+        {k: jnp.asarray(v) for k, v in batch.items()}, jnp.asarray(omega_net))
+    np.testing.assert_array_equal(np.asarray(supervised), [[True, True]])
+    np.testing.assert_allclose(np.asarray(log_rotation), omega_gt, atol=2e-3)
+    loss = rotation_loss(jnp.asarray(omega_net), log_rotation, supervised)
+    # Both pairs count: the mean L1 of the two ground-truth rotation vectors (F2F to 2e-3 per
+    # component), 0.0222 here; masked by `success` only the driving pair would count (0.0152).
+    l1 = np.abs(omega_gt).sum(-1)[0]
+    np.testing.assert_allclose(float(loss), l1.mean(), atol=2e-3)
+    assert abs(float(loss) - l1[1]) > 5e-3

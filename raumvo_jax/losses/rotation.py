@@ -13,7 +13,7 @@ def rotation_loss(omega_network, omega_f2f, success, *, stop_target: bool = True
 
     omega_network: (..., 3) the pose network's rotation vectors (radians);
     omega_f2f: (..., 3) ``log(R_F2F)`` of the same pairs; success: (...,) bool
-    (F2F converged and was well-posed). ``stop_target`` treats F2F as a fixed
+    (the pairs to supervise: the train step passes F2F's ``rotation_valid``). ``stop_target`` treats F2F as a fixed
     target (the adjoint ``stop``); with ``False`` gradients reach F2F's
     inputs through its solve. Returns a scalar (0 when no pair succeeded).
     """

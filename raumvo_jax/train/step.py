@@ -55,7 +55,7 @@ def phase_weights(loss_config: dict, phase: int) -> dict:
 
 
 def _f2f_rotation(batch, omega_network, f2f_config):
-    """F2F on both pairs of every triplet: (log_rotation (B, 2, 3), success (B, 2))."""
+    """F2F on both pairs of every triplet: (log_rotation (B, 2, 3), rotation valid (B, 2) bool)."""
     from raumvo_jax.f2f import bearings_from_matches, solve_f2f
 
     adjoint = f2f_config["adjoint"]
@@ -71,7 +71,10 @@ def _f2f_rotation(batch, omega_network, f2f_config):
     result = solve_f2f(bearings_a, bearings_b, R_init, weights, adjoint=adjoint,
                        max_steps=int(f2f_config["max_steps"]), min_matches=int(f2f_config["min_matches"]))
     enough = jnp.sum(weights > 0, axis=-1) >= int(f2f_config["min_matches"])
-    success = result.success & enough & jnp.all(jnp.isfinite(result.log_rotation), axis=-1)
+    # The rotation is supervised wherever F2F's rotation is valid: its strict `success` also
+    # needs a well-posed translation, which would drop exactly the pairs (standing still,
+    # turning on the spot) where the rotation is best determined and matters most.
+    success = result.rotation_valid & enough & jnp.all(jnp.isfinite(result.log_rotation), axis=-1)
     log_rotation = result.log_rotation
     if adjoint == "stop":
         log_rotation = jax.lax.stop_gradient(log_rotation)
