@@ -70,9 +70,15 @@ def test_shapes_and_ranges_of_small_networks():
         dv = depth_net.init(jax.random.key(1), x, train=False)
         pv = pose_net.init(jax.random.key(2), x, x, train=False)
         disparity, updates = depth_net.apply(dv, x, train=True, mutable=["batch_stats"])
-        return disparity, depth_net.apply(dv, x, train=False), pose_net.apply(pv, x, x[::-1], train=False), updates, dv
+        scaled = PoseNet(stage_sizes=(1, 1, 1, 1), width_divisor=8, translation_scale=0.1, rotation_scale=1.0)
+        return (disparity, depth_net.apply(dv, x, train=False), pose_net.apply(pv, x, x[::-1], train=False), updates,
+                dv, scaled.apply(pv, x, x[::-1], train=False))
 
-    disparity_train, disparity, pose, updates, dv = run(x)
+    disparity_train, disparity, pose, updates, dv, pose_scaled = run(x)
+    # Output scaling per part (default Monodepth2's 0.01 for all six): the same parameters give
+    # the same decoder output times 0.1 (translation) and 1.0 (rotation).
+    np.testing.assert_allclose(np.asarray(pose_scaled), np.asarray(pose) * np.array([10.0] * 3 + [100.0] * 3),
+                               rtol=1e-5, atol=1e-9)
     assert disparity.shape == (2, 64, 96, 1) and disparity.dtype == jnp.float32
     assert bool(jnp.all((disparity > 0) & (disparity < 1)))
     assert pose.shape == (2, 6) and bool(jnp.all(jnp.isfinite(pose)))

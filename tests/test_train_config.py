@@ -47,3 +47,24 @@ def test_bad_config_files(tmp_path):
     (tmp_path / "empty.py").write_text("x = 1\n")
     with pytest.raises(ConfigError, match="get_config"):
         load_config(tmp_path / "empty.py")
+
+
+def test_pose_zero_init_zeroes_only_the_last_pose_layer():
+    import jax
+    import numpy as np
+
+    from raumvo_jax.train.state import create_train_state
+
+    config = load_config(CONFIGS / "smoke.py")
+    plain = create_train_state(jax.random.key(0), config)
+    config["model"]["pose_zero_init"] = True
+    zeroed = create_train_state(jax.random.key(0), config)
+    last = zeroed.params["pose"]["decoder"]["pose_2"]
+    assert set(last) == {"kernel", "bias"} and all(not np.any(np.asarray(v)) for v in last.values())
+    assert np.any(np.asarray(plain.params["pose"]["decoder"]["pose_2"]["kernel"]))
+    # everything else is drawn exactly as without the option
+    rest = lambda p: [np.asarray(x) for x in jax.tree_util.tree_leaves(  # noqa: E731
+        {"depth": p["depth"], "pose": {**p["pose"], "decoder": {k: v for k, v in p["pose"]["decoder"].items()
+                                                                 if k != "pose_2"}}})]
+    for a, b in zip(rest(zeroed.params), rest(plain.params)):
+        np.testing.assert_array_equal(a, b)

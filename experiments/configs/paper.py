@@ -23,6 +23,9 @@ def get_config() -> dict:
             "pretrained": None,                # torchvision resnet18 .pth for both encoders
             "encoder_blocks": [2, 2, 2, 2],    # ResNet18; smaller only for tests
             "width_divisor": 1,                # channels // divisor; > 1 only for tests
+            "pose_translation_scale": 0.01,    # pose decoder output scaling (Monodepth2: 0.01 for all six)
+            "pose_rotation_scale": 0.01,
+            "pose_zero_init": False,           # last pose layer starts at zero (identity motions)
         },
         "loss": {
             "ssim_weight": 0.85,

@@ -6,7 +6,10 @@ radians) of ``T_a_b`` (maps points in frame b to frame a; see
 docs/INTERFACES.md). Images (B, H, W, 3) in [0, 1], a earlier than b.
 
 Decoder (the paper's, as Monodepth2's ``PoseDecoder``): 1x1 conv to 256 + ReLU,
-two 3x3 convs of 256 + ReLU, a 1x1 conv to 6 values, spatial mean, times 0.01.
+two 3x3 convs of 256 + ReLU, a 1x1 conv to 6 values, spatial mean, times 0.01
+(``translation_scale`` / ``rotation_scale``: the same 0.01 by default; a config may
+scale the translation up so that it learns as fast as the depth, see
+experiments/configs/cpu_small.py).
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ class PoseDecoder(nn.Module):
 
     dtype: Any = jnp.float32
     channels: int = 256
+    translation_scale: float = POSE_OUTPUT_SCALE
+    rotation_scale: float = POSE_OUTPUT_SCALE
 
     @nn.compact
     def __call__(self, feature):
@@ -37,7 +42,9 @@ class PoseDecoder(nn.Module):
         x = nn.relu(nn.Conv(c, (3, 3), padding=((1, 1), (1, 1)), dtype=self.dtype, name="pose_0")(x))
         x = nn.relu(nn.Conv(c, (3, 3), padding=((1, 1), (1, 1)), dtype=self.dtype, name="pose_1")(x))
         x = nn.Conv(6, (1, 1), dtype=self.dtype, name="pose_2")(x)
-        return POSE_OUTPUT_SCALE * jnp.mean(x.astype(jnp.float32), axis=(1, 2))
+        x = jnp.mean(x.astype(jnp.float32), axis=(1, 2))
+        scale = jnp.asarray([[self.translation_scale] * 3 + [self.rotation_scale] * 3], jnp.float32)  # (1, 6)
+        return x * scale
 
 
 class PoseNet(nn.Module):
@@ -49,6 +56,8 @@ class PoseNet(nn.Module):
     dtype: Any = jnp.float32
     stage_sizes: tuple = (2, 2, 2, 2)
     width_divisor: int = 1
+    translation_scale: float = POSE_OUTPUT_SCALE
+    rotation_scale: float = POSE_OUTPUT_SCALE
 
     @nn.compact
     def __call__(self, image_a, image_b, train: bool = False):
@@ -59,4 +68,5 @@ class PoseNet(nn.Module):
         x = jnp.concatenate([image_a, image_b], axis=-1)
         features = ResNet18Encoder(6, tuple(self.stage_sizes), self.width_divisor, dtype=self.dtype,
                                    name="encoder")(x, train)
-        return PoseDecoder(dtype=self.dtype, channels=256 // self.width_divisor, name="decoder")(features[-1])
+        return PoseDecoder(dtype=self.dtype, channels=256 // self.width_divisor, translation_scale=self.translation_scale,
+                           rotation_scale=self.rotation_scale, name="decoder")(features[-1])

@@ -18,6 +18,7 @@ import numpy as np
 import optax
 
 from raumvo_jax.nets import DepthNet, PoseNet
+from raumvo_jax.nets.pose import POSE_OUTPUT_SCALE
 
 __all__ = ["TrainState", "create_train_state", "abstract_train_state", "make_models", "make_optimizer", "set_learning_rate",
            "learning_rate", "compute_dtype"]
@@ -47,7 +48,9 @@ def make_models(model_config: dict):
     sizes = tuple(model_config.get("encoder_blocks", (2, 2, 2, 2)))
     divisor = int(model_config.get("width_divisor", 1))
     return (DepthNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor),
-            PoseNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor))
+            PoseNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor,
+                    translation_scale=float(model_config.get("pose_translation_scale", POSE_OUTPUT_SCALE)),
+                    rotation_scale=float(model_config.get("pose_rotation_scale", POSE_OUTPUT_SCALE))))
 
 
 _OPTIMIZERS: dict = {}
@@ -82,6 +85,14 @@ def create_train_state(rng, config: dict) -> TrainState:
     depth_vars = host_init(jax.eval_shape(lambda x: depth_net.init(key, x, train=False), dummy), rng, 1)
     pose_vars = host_init(jax.eval_shape(lambda x: pose_net.init(key, x, x, train=False), dummy), rng, 2)
     params = {"depth": depth_vars["params"], "pose": pose_vars["params"]}
+    if config["model"].get("pose_zero_init", False):
+        # The last pose layer starts at zero: the first motions are the identity, so the
+        # photometric loss gives the depth no gradient until the pose network has moved
+        # (a random initial motion otherwise pushes every depth far away, towards the
+        # static-scene minimum, before the translation has learnt a direction).
+        decoder = dict(params["pose"]["decoder"])
+        decoder["pose_2"] = {k: jnp.zeros_like(v) for k, v in decoder["pose_2"].items()}
+        params["pose"] = {**params["pose"], "decoder": decoder}
     batch_stats = {"depth": depth_vars["batch_stats"], "pose": pose_vars["batch_stats"]}
     pretrained = config["model"].get("pretrained")
     if pretrained:
