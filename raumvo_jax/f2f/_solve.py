@@ -76,6 +76,18 @@ _MAD_TO_SIGMA = 1.4826
 LAMBDA_0 = 1e-4
 
 
+def _ridge_factor(dtype):
+    """Ridge ``mu`` of ``A + mu I`` relative to the mean eigenvalue ``trace(A) / 9``.
+
+    It must exceed the rounding error of A's eigenvalues or the Cholesky
+    factor of a noise-free (rank-8) A is NaN: in float32 A's null eigenvalue
+    comes out as -3e-8 (trace 1), so 1e-7 of the mean failed on ~8% of
+    noise-free N=200 pairs (a failed solve at the start rotation). 1e-5 leaves
+    a 30x margin; the ridge only adds the constant ``2 mu`` to the cost.
+    """
+    return 1e-5 if dtype == jnp.float32 else 1e-7
+
+
 class F2FResult(NamedTuple):
     """Batched result of :func:`solve_f2f` (every field has the batch axis B first).
 
@@ -255,10 +267,10 @@ def _sanitize(fa, fb, w):
     fb0 = jnp.where(finite[:, None], fb, ez)
     na2, nb2 = jnp.sum(fa0 * fa0, -1), jnp.sum(fb0 * fb0, -1)
     valid = finite & (na2 > tiny) & (nb2 > tiny) & (w > 0)
-    fa1 = jnp.where(valid[:, None], fa0, ez)
-    fb1 = jnp.where(valid[:, None], fb0, ez)
-    fa1 = fa1 / jnp.sqrt(jnp.sum(fa1 * fa1, -1, keepdims=True))
-    fb1 = fb1 / jnp.sqrt(jnp.sum(fb1 * fb1, -1, keepdims=True))
+    # One pass: normalise with the norms above (safe 1 where invalid), then select.
+    one = jnp.ones_like(na2)
+    fa1 = jnp.where(valid[:, None], fa0 / jnp.sqrt(jnp.where(valid, na2, one))[:, None], ez)
+    fb1 = jnp.where(valid[:, None], fb0 / jnp.sqrt(jnp.where(valid, nb2, one))[:, None], ez)
     w1 = jnp.where(valid, w, jnp.zeros_like(w))
     return fa1, fb1, w1, valid
 
@@ -350,8 +362,44 @@ class _UnrolledAdjoint(optx.AbstractAdjoint):
         return primal_fn(inputs + (functools.partial(eqxi.while_loop, kind="bounded"),))
 
 
+# The rounding-floor stop (see _LevenbergMarquardt): the step LM proposes
+# next is predicted to lower the loss by less than STALL_FACTOR * eps * loss.
+STALL_FACTOR = 4.0
+
+
+class _LevenbergMarquardt(optx.LevenbergMarquardt):
+    """optimistix's LM with one more, scale-free stop: the rounding floor.
+
+    optimistix stops when an *accepted* step is small in both y and f (Cauchy).
+    Near the minimum of this problem in float32 the loss differences of the
+    proposed steps are rounding noise: the trust region rejects them at random,
+    shrinks the step by 4x each time and accepts one only by luck, so a pair
+    spent most of its steps (median 17, up to 28 from a 5 degree start; N=200,
+    1 px) on that plateau. Here the solve also stops when the step LM proposes next is predicted
+    (Gauss-Newton model, ``0.5 (|J dy + f|^2 - |f|^2)``) to lower the loss by
+    less than ``STALL_FACTOR * eps * loss``: below the rounding noise of the loss
+    (measured: successive losses near the minimum differ by ~5 eps * loss), no
+    step can then make a measurable decrease, and
+    the last accepted iterate is returned. In float64 with quadratic
+    convergence the Cauchy test fires first (the step jumps from far above the
+    floor to far below it).
+    """
+
+    def step(self, fn, y, args, options, state, tags):
+        # After super().step, y is the last accepted iterate, state.f_info its
+        # residual and Jacobian, and state.y_eval the next proposed point.
+        y, state, aux = super().step(fn, y, args, options, state, tags)
+        f = state.f_info.residual
+        dy = state.y_eval - y
+        jdy = state.f_info.jac.mv(dy)
+        predicted = -jnp.sum(f * jdy) - 0.5 * jnp.sum(jdy * jdy)  # = 0.5 (|f|^2 - |f + J dy|^2)
+        loss = 0.5 * jnp.sum(f * f)
+        stalled = predicted <= STALL_FACTOR * jnp.finfo(f.dtype).eps * loss
+        return y, eqx.tree_at(lambda st: st.terminate, state, state.terminate | stalled), aux
+
+
 def _levenberg_marquardt(rtol, atol):
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    solver = _LevenbergMarquardt(rtol=rtol, atol=atol)
     return eqx.tree_at(lambda sv: sv.search, solver, _TrustRegion())
 
 
@@ -367,7 +415,7 @@ def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol):
     eye9 = jnp.eye(9, dtype=dtype)
     setup = (lambda x: x) if adjoint == "unrolled" else jax.lax.stop_gradient
     # Ridge: adds 2 mu to the cost (|E|_F^2 = 2), keeps Cholesky finite and smooth.
-    mu = setup(1e-7 * jnp.trace(A_normalised) / 9.0 + jnp.asarray(1e-12, dtype))
+    mu = setup(_ridge_factor(dtype) * jnp.trace(A_normalised) / 9.0 + jnp.asarray(1e-12, dtype))
     L = jnp.linalg.cholesky(A_normalised + mu * eye9)
     M0 = setup(_moment_from_epipolar(A_normalised, R0))
     t0 = jnp.linalg.eigh(M0)[1][:, 0]
@@ -408,14 +456,18 @@ def _solve_pair(fa, fb, w, R_init, *, adjoint, max_steps, robust, rtol, atol, mi
     # so that no derivative (eigh, Cholesky) meets a degenerate matrix.
     stand_in = jnp.diag(jnp.arange(1.0, 10.0, dtype=dtype)) / 45.0
 
-    def normalised_moment(weights):
-        A = epipolar_moment(fa, fb, weights)
+    def normalise(A, weights):
         total = jnp.sum(weights)
         A = A / jnp.maximum(jax.lax.stop_gradient(total), jnp.asarray(1e-30, dtype))
         return jnp.where(total > 0, A, stand_in)
 
+    def normalised_moment(weights):
+        return normalise(epipolar_moment(fa, fb, weights), weights)
+
     if robust is None:
-        R, t, ok, steps = _lm_solve(normalised_moment(w), R0, y0, adjoint, max_steps, rtol, atol)
+        # A is built once (O(81 N)) and reused for the outputs below.
+        A_final = epipolar_moment(fa, fb, w)
+        R, t, ok, steps = _lm_solve(normalise(A_final, w), R0, y0, adjoint, max_steps, rtol, atol)
         w_final = w
     else:
         # Round 0 is the plain solve, rounds 1..K reweight. A scan keeps one
@@ -431,20 +483,25 @@ def _solve_pair(fa, fb, w, R_init, *, adjoint, max_steps, robust, rtol, atol, mi
         t_start = jnp.zeros(3, dtype).at[2].set(1.0)
         init = (R0, t_start, jnp.asarray(False), jnp.zeros((), jnp.int32), w)
         (R, t, ok, steps, w_final), _ = jax.lax.scan(round_, init, jnp.arange(robust.iterations + 1))
+        A_final = epipolar_moment(fa, fb, w_final)
 
-    # Outputs at the solution (with the final weights, unnormalised).
-    A_final = epipolar_moment(fa, fb, w_final)
+    # Outputs at the solution (with the final weights, unnormalised A_final).
     evals = jnp.linalg.eigvalsh(jax.lax.stop_gradient(_moment_from_epipolar(A_final, R)))
     lam_min = t @ _moment_from_epipolar(A_final, R) @ t  # = evals[0] at the optimum, differentiable
     lam_mid = evals[1]
     ratio = jnp.where(lam_mid > 0, evals[0] / jnp.where(lam_mid > 0, lam_mid, 1.0), jnp.ones_like(lam_mid))
 
     # Cheirality: majority (weighted) vote over all matches on the sign of both depths.
+    # With n = f_a x R f_b the depths' signs are those of (t x R f_b) . n and
+    # -(f_a x t) . n; for unit bearings (Lagrange's identity) these are
+    # t.f_a - c t.R f_b and c t.f_a - t.R f_b with c = f_a . R f_b: three dot
+    # products per match instead of three cross products.
     Rs, ts = jax.lax.stop_gradient(R), jax.lax.stop_gradient(t)
-    rotated = fb @ Rs.T
-    normals = jnp.cross(fa, rotated)
-    depth_a = jnp.sum(jnp.cross(ts, rotated) * normals, -1)
-    depth_b = -jnp.sum(jnp.cross(fa, ts) * normals, -1)
+    cos_ab = jnp.einsum("ni,ij,nj->n", fa, Rs, fb)
+    t_fa = fa @ ts
+    t_rfb = fb @ (Rs.T @ ts)
+    depth_a = t_fa - cos_ab * t_rfb
+    depth_b = cos_ab * t_fa - t_rfb
     vote = jnp.sum(w_final * (jnp.sign(depth_a) + jnp.sign(depth_b)))
     t = jnp.where(vote < 0, -t, t)
 
