@@ -5,6 +5,7 @@ cell of the issue (motion x N x noise x outliers x start) with --scenes scenes
 per cell (default 32), float32 (as on the device), plain and robust (Cauchy).
 
     PYTHONPATH=. python benchmarks/bench_f2f.py [--scenes 32] [--quick] [--no-kitti]
+        [--no-timing] [--no-robust] [--target-cell]
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import os
 import pathlib
 import sys
 import time
+import zlib
 
 import cv2
 import jax
@@ -55,8 +57,12 @@ def synthetic_grid(args):
     motions = ("random",) if args.quick else ("random", "car")
     header = f"{'motion':6} {'N':>4} {'noise':>5} {'out%':>4} {'start':>8} {'solver':>9} {'median':>8} {'p95':>8} {'>1deg':>6} {'valid':>6}"
     print(header)
-    for motion, N, noise, outl in itertools.product(motions, Ns, (0.0, 0.5, 1.0), (0.0, 0.1, 0.3)):
-        seed = hash((motion, N, noise, outl)) % (2**31)
+    cells = itertools.product(motions, Ns, (0.0, 0.5, 1.0), (0.0, 0.1, 0.3))
+    if args.target_cell:
+        cells = [("random", 200, 1.0, 0.0), ("random", 200, 0.0, 0.0)]
+    for motion, N, noise, outl in cells:
+        # A stable seed per cell (Python's hash of a str changes per process).
+        seed = zlib.crc32(repr((motion, N, noise, outl)).encode())
         rng = np.random.default_rng(seed)
         sc = make_two_view_scenes(args.scenes, N, rng=rng, noise_px=noise, outlier_fraction=outl, motion=motion)
         fa = jnp.asarray(camera.bearings_from_pixels(sc.keypoints_a, sc.K), jnp.float32)
@@ -67,7 +73,7 @@ def synthetic_grid(args):
         print(f"{motion:6} {N:4d} {noise:5.1f} {outl*100:4.0f} {'-':>8} {'5-point':>9} {s['median']:8.4f} {s['p95']:8.4f} {s['above_1deg']:6.3f} {'':>6}")
         for start in STARTS:
             R0 = jnp.asarray(_starts(sc.R_a_b, start, rng), jnp.float32)
-            for robust in (False, True):
+            for robust in (False,) if args.no_robust else (False, True):
                 res = _solver(robust)(fa, fb, R0)
                 err = rotation_error_deg(np.asarray(res.rotation, np.float64), sc.R_a_b)
                 s = _stats(err)
@@ -185,10 +191,15 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="N = 200, random motion only")
     p.add_argument("--no-grid", action="store_true")
     p.add_argument("--no-kitti", action="store_true")
+    p.add_argument("--no-timing", action="store_true")
+    p.add_argument("--no-robust", action="store_true", help="grid: plain F2F only")
+    p.add_argument("--target-cell", action="store_true",
+                   help="grid: only the target cell (random motion, N=200, 1 px, no outliers) and its noise-free twin")
     p.add_argument("--data", default=os.environ.get("RAUMVO_SHARED_DATA", str(pathlib.Path(__file__).resolve().parents[2] / "shared" / "data")))
     args = p.parse_args(argv)
     result = dict(device=str(jax.devices()[0]), scenes_per_cell=args.scenes, dtype="float32")
-    result["timing"] = timing(args)
+    if not args.no_timing:
+        result["timing"] = timing(args)
     if not args.no_kitti:
         result["kitti"] = kitti(args)
     if not args.no_grid:

@@ -2,11 +2,12 @@
 
 Rows: building A alone, the solve capped at 1 and 5 LM steps (set-up + steps),
 and the default solve (max_steps=50), each as wall and CPU (process_time)
-microseconds per pair, median of --repeats warmed calls. A vmapped while loop
+microseconds per pair, median of --repeats warmed calls; then the default
+solve at batch 1 (per pair, median over --single pairs). A vmapped while loop
 runs every pair for the batch's largest step count, which the last row prints.
 Ends with one JSON line.
 
-    PYTHONPATH=. python benchmarks/bench_f2f_profile.py [--batch 256] [--repeats 9]
+    PYTHONPATH=. python benchmarks/bench_f2f_profile.py [--batch 256] [--repeats 9] [--single 8]
 """
 
 import argparse
@@ -38,6 +39,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--repeats", type=int, default=9)
+    p.add_argument("--single", type=int, default=8, help="pairs timed one by one (batch 1)")
     args = p.parse_args(argv)
     rng = np.random.default_rng(1)
     B = args.batch
@@ -57,6 +59,16 @@ def main(argv=None):
         name = f"solve max_steps={max_steps} (steps median {np.median(steps):.0f}, max {steps.max()})"
         out[f"max_steps_{max_steps}"] = dict(wall_us=wall, cpu_us=cpu, steps_median=float(np.median(steps)), steps_max=int(steps.max()))
         print(f"{name:40s} wall {wall:8.1f} us/pair  cpu {cpu:8.1f} us/pair")
+    print(f"{'steps of the default solve':40s} p50 {np.percentile(steps, 50):.0f} p90 {np.percentile(steps, 90):.0f} p99 {np.percentile(steps, 99):.0f} max {steps.max()}")
+    # Batch 1: the same solve pair by pair (first --single pairs), per-call time.
+    fn = jax.jit(functools.partial(f2f.solve_f2f, adjoint="stop"))
+    walls, cpus = [], []
+    for i in range(args.single):
+        wall, cpu = _time(fn, (fa[i : i + 1], fb[i : i + 1], R0[i : i + 1]), args.repeats, 1)
+        walls.append(wall)
+        cpus.append(cpu)
+    out["batch1"] = dict(wall_us=float(np.median(walls)), cpu_us=float(np.median(cpus)), pairs=args.single)
+    print(f"{'solve batch 1 (median over pairs)':40s} wall {np.median(walls):8.1f} us/pair  cpu {np.median(cpus):8.1f} us/pair")
     print(json.dumps(dict(batch=B, n=200, dtype="float32", **out)))
 
 
