@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from raumvo_jax._atomic import atomic_write_text
-from raumvo_jax.geometry import se3, so3
+from raumvo_jax.geometry import se3
 
 __all__ = [
     "MODES",

@@ -1,7 +1,6 @@
 """Cameras: KITTI calibration files, intrinsics under resize/crop/flip, projection."""
 
 import cv2
-import hypothesis.extra.numpy as hnp
 import jax
 import jax.numpy as jnp
 import numpy as np

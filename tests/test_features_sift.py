@@ -1,7 +1,5 @@
 """SIFT / ORB matching, the confidence map, input handling and match quality measures."""
 
-import itertools
-
 import cv2
 import numpy as np
 import pytest

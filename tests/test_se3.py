@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
-from raumvo_jax.geometry import se3, so3
+from raumvo_jax.geometry import se3
 
 
 def rodrigues(omega):

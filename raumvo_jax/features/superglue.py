@@ -206,7 +206,7 @@ class SuperGlue(nn.Module):
         Z = log_optimal_transport(scores, bin_score, mask0, mask1, self.sinkhorn_iterations)
 
         inner = Z[:, :-1, :-1]
-        max0, max1 = jnp.max(inner, axis=2), jnp.max(inner, axis=1)
+        max0 = jnp.max(inner, axis=2)
         indices0, indices1 = jnp.argmax(inner, axis=2), jnp.argmax(inner, axis=1)
         m, n = inner.shape[1], inner.shape[2]
         mutual0 = (jnp.arange(m)[None, :] == jnp.take_along_axis(indices1, indices0, axis=1)) & mask0
