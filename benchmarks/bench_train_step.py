@@ -178,7 +178,7 @@ def run_variant(name: str, args) -> dict:
         if not (args.md2_step and args.md2_src and args.md2_python):
             raise SystemExit("variant md2 needs --md2-step, --md2-src and --md2-python")
         env["MD2_SRC"] = args.md2_src
-        code = _MD2_CHILD.format(batch=args.batch, threads=args.threads, steps=args.steps, md2_step=args.md2_step)
+        code = _MD2_CHILD.format(batch=args.batch, threads=args.threads or len(os.sched_getaffinity(0)), steps=args.steps, md2_step=args.md2_step)
         cmd = [args.md2_python, "-c", code]
     else:
         if args.automask:  # Monodepth2's step auto-masks; later overrides may still turn it off
