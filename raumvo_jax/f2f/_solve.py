@@ -81,7 +81,7 @@ def _ridge_factor(dtype):
 
     It must exceed the rounding error of A's eigenvalues or the Cholesky
     factor of a noise-free (rank-8) A is NaN: in float32 A's null eigenvalue
-    comes out as -3e-8 (trace 1), so 1e-7 of the mean failed on ~8% of
+    comes out as -3e-8 (trace 1), so 1e-7 of the mean failed on 8-13% of
     noise-free N=200 pairs (a failed solve at the start rotation). 1e-5 leaves
     a 30x margin; the ridge only adds the constant ``2 mu`` to the cost.
     """
