@@ -330,6 +330,18 @@ def run_table_experiment(name: str, description: str, config: dict, paper_table:
     return {"scores": scores, "paths": paths, "results": results}
 
 
+def run_script(main) -> None:
+    """``main()`` as a command: bad input (a missing file, a malformed world or checkpoint) ends
+    in one line on stderr and exit status 2, not a traceback."""
+    from raumvo_jax.data import DataError
+
+    try:
+        main()
+    except (FileNotFoundError, NotADirectoryError, DataError, ValueError) as exc:
+        print(f"{pathlib.Path(sys.argv[0]).name}: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def fallbacks(results: dict[str, dict[str, odometry.OdometryResult]]) -> dict:
     """{label: {seq: {"rotation_source": {...}, "translation_source": {...}}}} for the JSON record."""
     return {label: {name: res.counts for name, res in per_seq.items()} for label, per_seq in results.items()}
@@ -365,7 +377,7 @@ def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkp
                      matches=os.path.join(root, "matches"), synthetic=False, out=args.out, work=args.work,
                      progress=progress, train_sequences=list(paper_numbers.SEQUENCES[:9]))
     if getattr(args, "world_root", None):
-        from raumvo_jax.data import split_names
+        from raumvo_jax.data import DataError, split_names
 
         root = os.fspath(args.world_root)
         if not os.path.isfile(os.path.join(root, "synth.json")):
@@ -381,9 +393,13 @@ def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkp
 
         checkpoint = None if args.checkpoint is None else os.fspath(args.checkpoint)
         size = tuple(read_run_config(checkpoint)["data"]["image_size"]) if checkpoint else (640, 192)
+        try:
+            train_sequences = split_names(root, "train")
+        except DataError:  # a world of test sequences only: the table experiments need none
+            train_sequences = []
         return Setup(root=root, sequences=seqs, ground_truth=gt, checkpoint=checkpoint,
                      matches=os.path.join(root, "matches"), synthetic=True, out=args.out, work=args.work,
-                     progress=progress, image_size=size, train_sequences=split_names(root, "train"))
+                     progress=progress, image_size=size, train_sequences=train_sequences)
     world = WORLDS[args.world]
     root, checkpoint = prepare_synthetic(args.work / args.world, world, progress=progress,
                                          checkpoint=args.checkpoint, need_checkpoint=need_checkpoint)

@@ -174,4 +174,4 @@ def _plot_curves(setup, curves) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    _common.run_script(main)

@@ -46,4 +46,4 @@ def main(argv=None, config=CONFIG) -> dict:
                                         "F2F initialisation", argv, extra_tables=solver_table)
 
 if __name__ == "__main__":
-    main()
+    _common.run_script(main)

@@ -51,4 +51,4 @@ def main(argv=None, config=CONFIG) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    _common.run_script(main)

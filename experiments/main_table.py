@@ -33,4 +33,4 @@ def main(argv=None, config=CONFIG) -> dict:
                                         "Odometry, {where} (7-DoF alignment)", argv)
 
 if __name__ == "__main__":
-    main()
+    _common.run_script(main)

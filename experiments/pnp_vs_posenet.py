@@ -33,4 +33,4 @@ def main(argv=None, config=CONFIG) -> dict:
                                         "PnP vs pose network", argv)
 
 if __name__ == "__main__":
-    main()
+    _common.run_script(main)

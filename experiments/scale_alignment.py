@@ -52,4 +52,4 @@ def main(argv=None, config=CONFIG) -> dict:
                                         extra_tables=acceptance_table)
 
 if __name__ == "__main__":
-    main()
+    _common.run_script(main)
