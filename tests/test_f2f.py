@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from raumvo_jax import f2f
-from raumvo_jax.f2f import _solve
+from raumvo_jax.f2f import _robust, _solve
 from raumvo_jax.f2f.synthetic import make_two_view_scenes, perturb_rotation, rotation_error_deg
 from raumvo_jax.geometry import so3
 
@@ -393,6 +393,44 @@ def test_robust_kernel_keeps_clean_solutions_and_reduces_outlier_error(scenes):
     # With 30% uniform outliers the IRLS fixed point is still biased (see the
     # closing note): assert the improvement, not the target.
     assert np.median(e_robust) < 0.8 * np.median(e_plain), (e_robust, e_plain)
+
+
+def test_consensus_robust_mode_recovers_rotation_with_30_percent_outliers():
+    """Random motion, 30% uniform outliers: the plain solve and session 1's
+    Cauchy IRLS end degrees off; the consensus mode (8-point MSAC on the
+    Sampson error, then biweight IRLS) recovers every rotation within 1 deg from
+    identity, and its gradient (weighted LS at the final weights) is finite."""
+    sc = make_two_view_scenes(B, N, rng=np.random.default_rng(13), noise_px=0.5, outlier_fraction=0.3)
+    fa, fb = (jnp.asarray(x) for x in _bearings(sc))
+    R0 = jnp.asarray(np.broadcast_to(np.eye(3), (B, 3, 3)))
+    plain, _, _ = _run(fa, fb, R0)
+    e_plain = rotation_error_deg(np.asarray(plain.rotation), sc.R_a_b)
+
+    def loss(fa):
+        res = f2f.solve_f2f(fa, fb, R0, robust="consensus", **TIGHT)
+        return _loss(res), res
+
+    (_, res), grad = jax.jit(jax.value_and_grad(loss, has_aux=True))(fa)
+    e = rotation_error_deg(np.asarray(res.rotation), sc.R_a_b)
+    assert np.median(e_plain) > 1.0, e_plain
+    assert np.all(np.asarray(res.rotation_valid))
+    assert np.all(e < 1.0), (e, e_plain)
+    assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0)
+    # Its two numerical pieces against numpy: the Householder null vector of
+    # 8 epipolar rows (vs SVD) and the Sampson terms (vs tangent-plane projections).
+    rng = np.random.default_rng(14)
+    rows = rng.normal(size=(4, 8, 9))
+    ref = np.linalg.svd(rows)[2][:, -1]
+    q = np.asarray(_robust.null_vector(jnp.asarray(rows)))
+    np.testing.assert_allclose(np.abs(np.sum(q * ref, -1)), 1.0, atol=1e-12)
+    fa1, fb1 = np.asarray(fa[0]), np.asarray(fb[0])
+    E = rng.normal(size=(3, 3, 3))
+    r, d = (np.asarray(x) for x in _robust.sampson_terms(jnp.asarray(fa1), jnp.asarray(fb1), jnp.asarray(E)))
+    np.testing.assert_allclose(r, np.einsum("ni,kij,nj->kn", fa1, E, fb1), rtol=1e-10, atol=1e-12)
+    proj = lambda f, v: v - np.sum(f * v, -1, keepdims=True) * f  # noqa: E731
+    d_ref = (np.sum(proj(fa1, np.einsum("kij,nj->kni", E, fb1)) ** 2, -1)
+             + np.sum(proj(fb1, np.einsum("kji,nj->kni", E, fa1)) ** 2, -1))
+    np.testing.assert_allclose(d, d_ref, rtol=1e-9, atol=1e-12)
 
 
 # ---------------------------------------------------------------------------

@@ -50,6 +50,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from raumvo_jax.f2f import _robust
 from raumvo_jax.geometry import so3
 from raumvo_jax.geometry._checks import check_trailing, is_concrete
 
@@ -66,10 +67,12 @@ __all__ = [
 ]
 
 ADJOINTS = ("implicit", "unrolled", "stop")
-KERNELS = ("huber", "cauchy")
+KERNELS = ("huber", "cauchy", "biweight")
 # Tuning constants of the kernels for 95% efficiency under Gaussian noise,
 # in units of the residual scale (sigma).
-_KERNEL_CONSTANT = {"huber": 1.345, "cauchy": 2.3849}
+_KERNEL_CONSTANT = {"huber": 1.345, "cauchy": 2.3849, "biweight": 4.685}
+# A consensus needs this many inliers before its rotation replaces the start.
+SAMPLE_MIN = 8
 # MAD -> sigma for Gaussian residuals.
 _MAD_TO_SIGMA = 1.4826
 # Initial LM damping relative to the mean diagonal of J^T J (see _lm_solve).
@@ -112,47 +115,86 @@ class F2FResult(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class Robust:
-    """Robust kernel on the per-match residual ``r_i = t . n_i``, by IRLS.
+    """Robust mode: optional consensus, then a kernel on the per-match residual, by IRLS.
 
-    kernel: ``"huber"`` or ``"cauchy"``.
-    scale: residual scale sigma (unitless, about pixel noise / focal length);
-        ``None`` re-estimates it each round as 1.4826 * median |r_i| (MAD)
-        over the valid matches, floored at ``min_scale``.
-    iterations: reweighted rounds after the first, unweighted solve.
+    kernel: ``"huber"``, ``"cauchy"`` or ``"biweight"`` (Tukey's: zero weight
+        beyond ``c = 4.685 sigma``).
+    scale: residual scale sigma; ``None`` re-estimates it each round as
+        1.4826 * median |r_i| (MAD) over the valid matches, floored at
+        ``min_scale`` (with a consensus, the biweight's default is ``c = threshold``).
+    iterations: reweighted rounds after the first solve (0 allowed).
     min_scale: floor of the estimated scale.
+    hypotheses: 0 (default: the first solve is the plain one, residual
+        ``r_i = t . n_i``) or the number K of 8-match samples of a consensus
+        (``raumvo_jax.f2f._robust.consensus``: MSAC on the Sampson error plus
+        local optimisation). With a consensus the first solve uses only its
+        inliers and *starts from its rotation* (``R_init`` is not used when at
+        least 8 inliers are found), and every round weights the matches by
+        the kernel of their Sampson error (radians) times the factor that
+        turns F2F's algebraic residual into the Sampson error (without it a
+        single outlier at a large disparity dominates). 128 hypotheses find
+        an all-inlier sample with probability 1 - 2e-4 at 30% outliers.
+    threshold: consensus inlier threshold on the Sampson error (radians,
+        about pixel error / focal length; 6e-3 = 3 px at f = 500 px).
+    refinements: local-optimisation rounds of the consensus.
+    starts: how many of the best hypotheses are refined (the best wins).
+
+    ``"consensus"`` as ``solve_f2f``'s ``robust`` argument is
+    ``Robust("biweight", iterations=3, hypotheses=128)``: the setting that meets
+    the issue's 30%-outlier target (docs/notes/issue-4.md).
 
     Each round recomputes the IRLS weights ``rho'(r) / r`` (Huber
-    ``min(1, k sigma / |r|)``, Cauchy ``1 / (1 + (r / (c sigma))^2)``) from the
-    residuals of the previous round, rebuilds ``A`` and re-solves from the
-    previous solution. Gradients treat these robust weight factors as
-    constants (``stop_gradient``): the derivative is that of the weighted
-    least-squares problem at the final weights, which drops the kernel's
-    ``rho''`` term. For Huber it is exact for matches inside the quadratic zone
-    and ignores the down-weighted ones' weight change.
+    ``min(1, k sigma / |r|)``, Cauchy ``1 / (1 + (r / (c sigma))^2)``, Tukey
+    ``(1 - (r / c)^2)^2`` inside c, biweight) from the residuals of the previous round,
+    rebuilds ``A`` and re-solves from the previous solution. Gradients treat
+    the consensus and these weight factors as constants (``stop_gradient``):
+    the derivative is that of the weighted least-squares problem at the final
+    weights, which drops the kernel's ``rho''`` term. For Huber it is exact
+    for matches inside the quadratic zone and ignores the down-weighted ones'
+    weight change. With a consensus, no gradient reaches ``R_init``.
     """
 
     kernel: str = "cauchy"
     scale: float | None = None
     iterations: int = 5
     min_scale: float = 1e-5
+    hypotheses: int = 0
+    threshold: float = 6e-3
+    refinements: int = 4
+    starts: int = 8
 
     def __post_init__(self):
         if self.kernel not in KERNELS:
             raise ValueError(f"f2f.Robust: argument 'kernel' must be one of {KERNELS}, got {self.kernel!r}")
-        if not (isinstance(self.iterations, int) and self.iterations >= 1):
-            raise ValueError(f"f2f.Robust: argument 'iterations' must be an integer >= 1, got {self.iterations!r}")
+        if not (isinstance(self.iterations, int) and self.iterations >= 0):
+            raise ValueError(f"f2f.Robust: argument 'iterations' must be an integer >= 0, got {self.iterations!r}")
         if self.scale is not None and not (np.isfinite(self.scale) and self.scale > 0):
             raise ValueError(f"f2f.Robust: argument 'scale' must be None or finite and > 0, got {self.scale!r}")
         if not (np.isfinite(self.min_scale) and self.min_scale > 0):
             raise ValueError(f"f2f.Robust: argument 'min_scale' must be finite and > 0, got {self.min_scale!r}")
+        for name in ("hypotheses", "refinements"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 0):
+                raise ValueError(f"f2f.Robust: argument '{name}' must be an integer >= 0, got {value!r}")
+        if not (isinstance(self.starts, int) and self.starts >= 1):
+            raise ValueError(f"f2f.Robust: argument 'starts' must be an integer >= 1, got {self.starts!r}")
+        if not (np.isfinite(self.threshold) and self.threshold > 0):
+            raise ValueError(f"f2f.Robust: argument 'threshold' must be finite and > 0, got {self.threshold!r}")
 
 
 def _as_robust(robust) -> Robust | None:
     if robust is None or isinstance(robust, Robust):
         return robust
-    if isinstance(robust, str):
+    if robust == "consensus":
+        return CONSENSUS
+    if isinstance(robust, str) and robust in KERNELS:
         return Robust(kernel=robust)
-    raise ValueError(f"f2f.solve_f2f: argument 'robust' must be None, 'huber', 'cauchy' or a Robust, got {robust!r}")
+    raise ValueError(
+        f"f2f.solve_f2f: argument 'robust' must be None, 'huber', 'cauchy', 'biweight', 'consensus' or a Robust, got {robust!r}"
+    )
+
+
+CONSENSUS = Robust("biweight", iterations=3, hypotheses=128)
 
 
 # ----------------------------------------------------------------------------
@@ -297,9 +339,15 @@ def _match_residuals(fa, fb, R, t):
     return jnp.cross(fa, fb @ R.T) @ t
 
 
-def _robust_factors(r, valid, robust: Robust):
+def _robust_factors(r, valid, robust: Robust, default_scale=None):
+    """IRLS weight factors ``rho'(r) / r`` (N,), zero for invalid matches (no gradient).
+
+    The scale is ``robust.scale``, else ``default_scale`` for the biweight (if given), else MAD.
+    """
     r = jax.lax.stop_gradient(r)
-    if robust.scale is None:
+    if robust.scale is None and default_scale is not None and robust.kernel == "biweight":
+        sigma = jnp.asarray(default_scale, r.dtype)
+    elif robust.scale is None:
         sigma = _MAD_TO_SIGMA * _masked_median(jnp.abs(r), valid)
         sigma = jnp.maximum(sigma, jnp.asarray(robust.min_scale, r.dtype))
     else:
@@ -308,6 +356,8 @@ def _robust_factors(r, valid, robust: Robust):
     if robust.kernel == "huber":
         a = jnp.abs(r)
         factor = jnp.where(a > c, c / jnp.where(a > c, a, c), jnp.ones_like(r))
+    elif robust.kernel == "biweight":
+        factor = jnp.where(jnp.abs(r) < c, (1.0 - (r / c) ** 2) ** 2, jnp.zeros_like(r))
     else:
         factor = 1.0 / (1.0 + (r / c) ** 2)
     return jax.lax.stop_gradient(jnp.where(valid, factor, jnp.zeros_like(r)))
@@ -418,12 +468,37 @@ def _solve_pair(fa, fb, w, R_init, *, adjoint, max_steps, robust, rtol, atol, mi
         R, t, ok, steps = _lm_solve(normalised_moment(w), R0, y0, adjoint, max_steps, rtol, atol)
         w_final = w
     else:
-        # Round 0 is the plain solve, rounds 1..K reweight. A scan keeps one
-        # copy of the LM solve in the program (compile time grows with copies).
+        # Round 0 solves on the consensus inliers (all matches without a
+        # consensus), rounds 1..K reweight. A scan keeps one copy of the LM
+        # solve in the program (compile time grows with copies).
+        if robust.hypotheses > 0:
+            # Consensus first (inliers and a rotation, independent of the
+            # start), then reweighting on the Sampson error (see _robust).
+            found = _robust.consensus(
+                fa, fb, valid, num_hypotheses=robust.hypotheses, threshold=robust.threshold,
+                refinements=robust.refinements, starts=robust.starts,
+            )
+            first = found.inliers.astype(dtype) * found.normalisation
+            R0 = jnp.where(jnp.sum(found.inliers) >= SAMPLE_MIN, found.rotation, R0)
+            # The biweight's c is the consensus threshold unless a scale is given.
+            biweight_scale = robust.threshold / _KERNEL_CONSTANT["biweight"]
+
+            def factors_fn(R_prev, t_prev):
+                r, d = _robust.sampson_parts(fa, fb, R_prev, t_prev)
+                normalisation = _robust.sampson_normalisation(d, valid)
+                sampson_error = jnp.abs(r) * jnp.sqrt(normalisation)
+                factors = _robust_factors(sampson_error, valid, robust, default_scale=biweight_scale)
+                return jax.lax.stop_gradient(factors * normalisation)
+        else:
+            first = jnp.ones_like(w)
+
+            def factors_fn(R_prev, t_prev):
+                return _robust_factors(_match_residuals(fa, fb, R_prev, t_prev), valid, robust)
+
         def round_(carry, k):
             R_prev, t_prev, _, steps_prev, _ = carry
-            factors = _robust_factors(_match_residuals(fa, fb, R_prev, t_prev), valid, robust)
-            factors = jnp.where(k == 0, jnp.ones_like(factors), factors)
+            factors = factors_fn(R_prev, t_prev)
+            factors = jnp.where(k == 0, first, factors)
             w_k = w * factors
             R_k, t_k, ok_k, steps_k = _lm_solve(normalised_moment(w_k), R_prev, y0, adjoint, max_steps, rtol, atol)
             return (R_k, t_k, ok_k, steps_prev + steps_k, w_k), None
@@ -522,7 +597,9 @@ def solve_f2f(
         reaches it is not ``rotation_valid``, except under ``"unrolled"``,
         where a fixed number of steps is a deliberate truncation.
       robust: None (plain least squares, the paper), ``"huber"``,
-        ``"cauchy"`` or a :class:`Robust`.
+        ``"cauchy"``, ``"biweight"`` (IRLS from the plain solution),
+        ``"consensus"`` (8-point consensus, then biweight IRLS on the Sampson
+        error: the mode for outliers) or a :class:`Robust`.
       rtol, atol: LM tolerances; default 1e-5 in float32, 1e-9 in float64.
       min_matches: matches with weight > 0 needed for a valid solve.
       max_eigenvalue_ratio: ``translation_valid`` needs the ratio of the two
