@@ -98,11 +98,17 @@ def sampson_normalisation(d, valid):
     least-squares fit. ``d`` is floored at 1% of its median over the valid
     matches (a match at the epipole has ``d -> 0``).
     """
-    n = jnp.sum(valid)
-    big = jnp.asarray(jnp.finfo(d.dtype).max, d.dtype)
-    median = jnp.sort(jnp.where(valid, d, big))[jnp.clip((n - 1) // 2, 0, d.shape[0] - 1)]
-    floor = jnp.maximum(1e-2 * jnp.where(n > 0, median, 1.0), jnp.asarray(1e-20, d.dtype))
+    floor = jnp.maximum(1e-2 * masked_median(d, valid), jnp.asarray(1e-20, d.dtype))
     return jnp.where(valid, 1.0 / jnp.maximum(d, floor), 0.0)
+
+
+def masked_median(x, valid):
+    """Median of ``x`` (N,) over ``valid`` entries (lower median); 1 if none."""
+    n = jnp.sum(valid)
+    big = jnp.asarray(jnp.finfo(x.dtype).max, x.dtype)
+    s = jnp.sort(jnp.where(valid, x, big))
+    k = jnp.clip((n - 1) // 2, 0, x.shape[0] - 1)
+    return jnp.where(n > 0, s[k], jnp.ones((), x.dtype))
 
 
 def sampson_parts(fa, fb, R, t):

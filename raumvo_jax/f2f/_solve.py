@@ -325,13 +325,7 @@ def _sanitize_start(R):
     return jnp.where(is_rotation, R_f, projected), finite
 
 
-def _masked_median(x, valid):
-    """Median of ``x`` over ``valid`` entries (lower median); 1 if none."""
-    n = jnp.sum(valid)
-    big = jnp.asarray(jnp.finfo(x.dtype).max, x.dtype)
-    s = jnp.sort(jnp.where(valid, x, big))
-    k = jnp.clip((n - 1) // 2, 0, x.shape[0] - 1)
-    return jnp.where(n > 0, s[k], jnp.ones((), x.dtype))
+_masked_median = _robust.masked_median  # one home (the consensus uses it too)
 
 
 def _match_residuals(fa, fb, R, t):
