@@ -161,11 +161,16 @@ def score_runs(setup: Setup, results: dict[str, dict[str, odometry.OdometryResul
 # ----------------------------------------------------------------------------- tables
 
 def columns_for(setup_or_sequences, evaluation: dict | None = None) -> list[str]:
-    """Sequence columns, then ``train_avg`` (when any of 00-08 is there) and ``total_avg``."""
+    """Sequence columns, then ``train_avg`` (when any of KITTI's 00-08 is there) and ``total_avg``.
+
+    A synthetic world's names are not KITTI's split (its 06-08 may be test sequences): no
+    ``train_avg`` there.
+    """
+    synthetic = isinstance(setup_or_sequences, Setup) and setup_or_sequences.synthetic
     seqs = setup_or_sequences.sequences if isinstance(setup_or_sequences, Setup) else list(setup_or_sequences)
     cols = list(seqs)
     if len(seqs) > 1:
-        if evaluation is None or evaluation.get("train_avg") is not None:
+        if not synthetic and (evaluation is None or evaluation.get("train_avg") is not None):
             if any(s in paper_numbers.SEQUENCES[:9] for s in seqs):
                 cols.append("train_avg")
         cols.append("total_avg")

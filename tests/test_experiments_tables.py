@@ -53,6 +53,9 @@ def test_tables_hold_our_rows_and_a_separate_block_of_published_numbers(tmp_path
     evaluation = _evaluation({"00": 1.5, "01": 2.5})
     columns = _common.columns_for(setup, evaluation)
     assert columns == ["00", "01", "total_avg"]  # no train average in this evaluation
+    with_train = dict(evaluation, train_avg=evaluation["total_avg"])
+    assert _common.columns_for(setup, with_train) == ["00", "01", "total_avg"]  # synthetic: 00-08 are not KITTI's split
+    assert _common.columns_for(["00", "01"], with_train) == ["00", "01", "train_avg", "total_avg"]
     rows = _common.rows_from_evaluation("ours-A", evaluation, columns)
     assert [r["metric"] for r in rows] == list(paper_numbers.METRICS)
     assert rows[0]["00"] == 1.5 and rows[0]["total_avg"] == 2.0
