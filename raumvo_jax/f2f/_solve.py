@@ -79,16 +79,35 @@ _MAD_TO_SIGMA = 1.4826
 LAMBDA_0 = 1e-4
 
 
-def _ridge_factor(dtype):
-    """Ridge ``mu`` of ``A + mu I`` relative to the mean eigenvalue ``trace(A) / 9``.
+# Ridges ``mu`` of ``A + mu I`` relative to the mean eigenvalue ``trace(A) / 9``.
+# The small one is used wherever its Cholesky factor is finite; it must exceed the
+# rounding error of A's eigenvalues, and in float32 a noise-free (rank-8) A's null
+# eigenvalue comes out as about -3e-8 (trace 1), so 1e-7 gave a NaN factor on 8-13%
+# of noise-free N=200 pairs (a failed solve at the start rotation). Those pairs
+# take the large ridge (a 30x margin). Not the large one everywhere: the ridge adds
+# the constant 2 mu to the cost, but to the Gauss-Newton model it adds curvature
+# mu along the translation too, and on a pure rotation (translation undetermined,
+# no curvature of its own there) 1e-5 kept LM from converging (50 steps, not
+# rotation_valid, against 12 with 1e-7).
+RIDGE_SMALL = 1e-7
+RIDGE_LARGE_FLOAT32 = 1e-5
 
-    It must exceed the rounding error of A's eigenvalues or the Cholesky
-    factor of a noise-free (rank-8) A is NaN: in float32 A's null eigenvalue
-    comes out as -3e-8 (trace 1), so 1e-7 of the mean failed on 8-13% of
-    noise-free N=200 pairs (a failed solve at the start rotation). 1e-5 leaves
-    a 30x margin; the ridge only adds the constant ``2 mu`` to the cost.
+
+def _ridged_cholesky(A, setup):
+    """Cholesky factor of ``A + mu I``: the small ridge where its factor is finite, else the large one.
+
+    The choice is probed on ``stop_gradient(A)`` and the factor computed once with the chosen
+    ridge, so that no NaN of a rejected factor can reach a gradient.
     """
-    return 1e-5 if dtype == jnp.float32 else 1e-7
+    dtype = A.dtype
+    eye9 = jnp.eye(9, dtype=dtype)
+    mean = jnp.trace(A) / 9.0
+    tiny = jnp.asarray(1e-12, dtype)
+    mu = RIDGE_SMALL * mean + tiny
+    if dtype == jnp.float32:
+        probe = jnp.linalg.cholesky(jax.lax.stop_gradient(A + mu * eye9))
+        mu = jnp.where(jnp.all(jnp.isfinite(probe)), mu, RIDGE_LARGE_FLOAT32 * mean + tiny)
+    return jnp.linalg.cholesky(A + setup(mu) * eye9)
 
 
 class F2FResult(NamedTuple):
@@ -455,12 +474,9 @@ def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol):
     is not differentiated. Under "unrolled" a truncated solve depends on it,
     so there it is differentiated too (t0 through ``eigh``).
     """
-    dtype = A_normalised.dtype
-    eye9 = jnp.eye(9, dtype=dtype)
     setup = (lambda x: x) if adjoint == "unrolled" else jax.lax.stop_gradient
     # Ridge: adds 2 mu to the cost (|E|_F^2 = 2), keeps Cholesky finite and smooth.
-    mu = setup(_ridge_factor(dtype) * jnp.trace(A_normalised) / 9.0 + jnp.asarray(1e-12, dtype))
-    L = jnp.linalg.cholesky(A_normalised + mu * eye9)
+    L = _ridged_cholesky(A_normalised, setup)
     M0 = setup(_moment_from_epipolar(A_normalised, R0))
     t0 = jnp.linalg.eigh(M0)[1][:, 0]
     basis = _tangent_basis(t0)
