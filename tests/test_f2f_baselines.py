@@ -65,3 +65,22 @@ def test_robust_factors_closed_form():
         np.testing.assert_allclose(got, want, rtol=1e-12)
     fixed = np.asarray(_robust_factors(r, valid, Robust("cauchy", scale=0.01)))
     np.testing.assert_allclose(fixed[3], 1 / (1 + (0.01 / (_KERNEL_CONSTANT["cauchy"] * 0.01)) ** 2))
+
+
+def test_opencv_failures_are_failed_estimates_not_errors(scene, monkeypatch):
+    """OpenCV's solvers raise on degenerate point sets (seen: findEssentialMat's 'solvePoly'
+    assertion on a 20 % resample of real matches, which ended a whole odometry run): each
+    baseline returns a failed estimate (the odometry then falls back to the pose network)."""
+    import cv2
+
+    def degenerate(*args, **kwargs):
+        raise cv2.error("OpenCV(5.1.0) mathfuncs.cpp:1601: error: (-215:Assertion failed) in function 'solvePoly'")
+
+    kpa, kpb, depth, K = scene.keypoints_a[0], scene.keypoints_b[0], scene.depth_a[0], scene.K[0]
+    monkeypatch.setattr(cv2, "findEssentialMat", degenerate)
+    assert not baselines.five_point(kpa, kpb, K).success
+    fallback = np.array([0.0, 0.0, 0.7])
+    res = baselines.align_translation_scale(kpa, kpb, depth, K, fallback_translation=fallback)
+    assert not res.accepted and np.array_equal(res.translation, fallback)
+    monkeypatch.setattr(cv2, "solvePnPRansac", degenerate)
+    assert not baselines.pnp_from_depth(kpa, kpb, depth, K).success

@@ -58,10 +58,13 @@ def five_point(keypoints_a, keypoints_b, K, *, threshold_px: float = 1.0, confid
     n = kpa.shape[0]
     if n < 5 or not (np.all(np.isfinite(kpa)) and np.all(np.isfinite(kpb))):
         return _failed(n)
-    E, mask = cv2.findEssentialMat(kpb, kpa, K, method=cv2.RANSAC, prob=confidence, threshold=threshold_px)
-    if E is None or E.shape != (3, 3):
+    try:  # degenerate point sets make OpenCV's solvers raise: a failed estimate, not an error
+        E, mask = cv2.findEssentialMat(kpb, kpa, K, method=cv2.RANSAC, prob=confidence, threshold=threshold_px)
+        if E is None or E.shape != (3, 3):
+            return _failed(n)
+        _, R, t, mask_pose = cv2.recoverPose(E, kpb, kpa, K, mask=mask.copy())
+    except cv2.error:
         return _failed(n)
-    _, R, t, mask_pose = cv2.recoverPose(E, kpb, kpa, K, mask=mask.copy())
     inliers = mask_pose.ravel() > 0
     return TwoViewPose(R, t.ravel() / max(np.linalg.norm(t), 1e-300), inliers, bool(inliers.sum() >= 5))
 
@@ -89,9 +92,12 @@ def pnp_from_depth(keypoints_a, keypoints_b, depth_a, K, *, threshold_px: float 
         return _failed(n)
     rays = np.linalg.solve(K, np.concatenate([kpa, np.ones((n, 1))], 1).T).T
     points_a = rays * depth[:, None]
-    found, rvec, tvec, idx = cv2.solvePnPRansac(
-        points_a[ok], kpb[ok], K, None, reprojectionError=threshold_px, iterationsCount=200, flags=cv2.SOLVEPNP_EPNP
-    )
+    try:
+        found, rvec, tvec, idx = cv2.solvePnPRansac(
+            points_a[ok], kpb[ok], K, None, reprojectionError=threshold_px, iterationsCount=200, flags=cv2.SOLVEPNP_EPNP
+        )
+    except cv2.error:  # a degenerate configuration: a failed estimate
+        return _failed(n)
     if not found or idx is None:
         return _failed(n)
     R_b_a, _ = cv2.Rodrigues(rvec)
@@ -179,7 +185,11 @@ def align_translation_scale(
         best = None
         for _ in range(essential_trials):
             idx = rng.choice(n, max(5, int(round(essential_fraction * n))), replace=False)
-            E, mask = cv2.findEssentialMat(kpb[idx], kpa[idx], K, method=cv2.RANSAC, prob=0.999, threshold=essential_threshold * fx)
+            try:  # a degenerate subset makes OpenCV's polynomial solver raise: skip that trial
+                E, mask = cv2.findEssentialMat(kpb[idx], kpa[idx], K, method=cv2.RANSAC, prob=0.999,
+                                               threshold=essential_threshold * fx)
+            except cv2.error:
+                continue
             if E is None or E.shape != (3, 3):
                 continue
             count = int(mask.sum())
@@ -187,7 +197,10 @@ def align_translation_scale(
                 best = (count, E)
         if best is None:
             return fail
-        _, R, t, _ = cv2.recoverPose(best[1], kpb, kpa, K)
+        try:
+            _, R, t, _ = cv2.recoverPose(best[1], kpb, kpa, K)
+        except cv2.error:
+            return fail
         R, t = R, t.ravel()
     else:
         R = np.asarray(rotation, np.float64)
