@@ -354,6 +354,19 @@ def fallbacks(results: dict[str, dict[str, odometry.OdometryResult]]) -> dict:
 
 # ----------------------------------------------------------------------------- inputs
 
+def _ground_truth(option: str, root: str, sequences) -> dict[str, np.ndarray]:
+    """``{name: T_w_cam}`` from ``ROOT/poses/NN.txt``; a missing file is named with ``option``."""
+    from raumvo_jax.eval import read_kitti_poses
+
+    gt = {}
+    for name in sequences:
+        path = os.path.join(root, "poses", f"{name}.txt")
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{option} {root}: no ground truth {path} for sequence {name}")
+        gt[name] = read_kitti_poses(path)
+    return gt
+
+
 def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkpoint: bool = True) -> Setup:
     """Check and gather every input before work starts.
 
@@ -371,12 +384,7 @@ def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkp
     if args.kitti:
         root = os.fspath(args.kitti)
         seqs = list(args.seqs or kitti_sequences)
-        gt = {}
-        for name in seqs:
-            path = os.path.join(root, "poses", f"{name}.txt")
-            if not os.path.isfile(path):
-                raise FileNotFoundError(f"--kitti {root}: no ground truth {path} for sequence {name}")
-            gt[name] = read_kitti_poses(path)
+        gt = _ground_truth("--kitti", root, seqs)
         return Setup(root=root, sequences=seqs, ground_truth=gt,
                      checkpoint=None if args.checkpoint is None else os.fspath(args.checkpoint),
                      matches=os.path.join(root, "matches"), synthetic=False, out=args.out, work=args.work,
@@ -388,12 +396,7 @@ def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkp
         if not os.path.isfile(os.path.join(root, "synth.json")):
             raise FileNotFoundError(f"--world-root {root}: no synth.json (not a world of `raumvo synth`)")
         seqs = list(args.seqs or split_names(root, "test"))
-        gt = {}
-        for name in seqs:
-            path = os.path.join(root, "poses", f"{name}.txt")
-            if not os.path.isfile(path):
-                raise FileNotFoundError(f"--world-root {root}: no ground truth {path} for sequence {name}")
-            gt[name] = read_kitti_poses(path)
+        gt = _ground_truth("--world-root", root, seqs)
         from raumvo_jax.train.checkpoint import read_run_config
 
         checkpoint = None if args.checkpoint is None else os.fspath(args.checkpoint)
