@@ -211,6 +211,10 @@ def train_small(root, workdir, train_names, config_path, *, overrides=(), image_
     config = apply_overrides(load_config(config_path), list(overrides))
     config["data"]["train_sequences"] = list(train_names)
     config["data"]["test_sequences"] = []
+    # The config's per-epoch odometry may name sequences of its own world (cpu_small: 00-02):
+    # keep those this world trains on, else evaluate on all of them.
+    chosen = [n for n in (config["eval"].get("sequences") or []) if n in config["data"]["train_sequences"]]
+    config["eval"]["sequences"] = chosen or None
     if image_size is not None:
         config["data"]["image_size"] = [int(image_size[0]), int(image_size[1])]
     if steps is not None:

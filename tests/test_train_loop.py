@@ -128,6 +128,9 @@ def test_bad_inputs_are_refused_before_training(full_run, world, config, tmp_pat
         train(with_rotation, world, tmp_path / "run2", progress=False)
     with pytest.raises(FileNotFoundError, match="config.json"):
         load_model(tmp_path)
+    elsewhere = apply_overrides(config, ["eval.sequences=['42']"])  # a sequence this world has not got
+    with pytest.raises(TrainingError, match="eval.sequences"):
+        train(elsewhere, world, tmp_path / "run3", progress=False)
 
 
 def test_cli_refuses_unknown_config_keys(world, tmp_path):

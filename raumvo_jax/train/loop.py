@@ -77,8 +77,11 @@ def open_training_data(config: dict, data_root, *, need_matches: bool):
             caches.append(load_match_cache(path))
     eval_names = config["eval"].get("sequences") or names
     eval_sequences = [s for s in sequences if s.name in eval_names]
-    eval_sequences += [open_kitti_sequence(root, n, stride=stride) for n in eval_names
-                       if n not in {s.name for s in sequences}]
+    try:
+        eval_sequences += [open_kitti_sequence(root, n, stride=stride) for n in eval_names
+                           if n not in {s.name for s in sequences}]
+    except (DataError, FileNotFoundError) as exc:
+        raise TrainingError(f"config eval.sequences {list(eval_names)}: {exc}") from None
     return sequences, caches, eval_sequences
 
 
