@@ -37,6 +37,11 @@ DEMO = {
     "train_config": "cpu_small",
     "train_minutes": 3.0,
     "seconds_per_step": 1.5,   # cpu_small at 192x64, batch 4, on 2 cores (sets the step count)
+    # cpu_small's pose settings (zero start, outputs scaled 0.1 / 1.0, depth 0.01-10) are tuned
+    # for its hour of training; after the demo's ~120 steps they leave the phase-1 rotation
+    # wild (measured: 27.9 deg per frame RPE). Monodepth2's own settings suit a short run.
+    "train_overrides": ["model.pose_zero_init=False", "model.pose_translation_scale=0.01",
+                        "model.pose_rotation_scale=0.01", "model.min_depth=0.1", "model.max_depth=100.0"],
 }
 
 
@@ -103,7 +108,7 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], train_minutes: 
     steps = max(4, int(round(train_minutes * 60.0 / DEMO["seconds_per_step"])))
     t0 = _stage(3, f"training a small model: {steps} steps, about {train_minutes:g} minutes here "
                    f"(phase 1, then phase 2 with the F2F rotation loss)")
-    train_small(world, checkpoint, train_names, _config_path(DEMO["train_config"]), overrides=train_overrides,
+    train_small(world, checkpoint, train_names, _config_path(DEMO["train_config"]), overrides=list(DEMO["train_overrides"]) + list(train_overrides),
                 image_size=size, steps=steps, epochs=4, progress=progress)
     timings["train_s"] = time.perf_counter() - t0
 
