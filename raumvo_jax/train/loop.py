@@ -107,10 +107,9 @@ def _f2f_rotations(omega_net, keypoints_a, keypoints_b, weights, K, f2f_config):
     bearings_b = bearings_from_matches(keypoints_b, K)
     result = solve_f2f(bearings_a, bearings_b, so3.exp(omega_net), weights, adjoint="stop",
                        max_steps=int(f2f_config["max_steps"]), min_matches=int(f2f_config["min_matches"]))
-    enough = jnp.sum(weights > 0, axis=-1) >= int(f2f_config["min_matches"])
-    # rotation_valid, not the strict success (which also needs a well-posed translation): as
-    # raumvo_jax.odometry, F2F's rotation is used wherever the rotation itself is valid.
-    ok = result.rotation_valid & enough & jnp.all(jnp.isfinite(result.log_rotation), axis=-1)
+    # rotation_valid (finite, from >= min_matches valid matches), not the strict success (which
+    # also needs a well-posed translation): as raumvo_jax.odometry and the training step.
+    ok = result.rotation_valid
     return jnp.where(ok[:, None], result.log_rotation, omega_net), ok
 
 

@@ -71,11 +71,11 @@ def _f2f_rotation(batch, omega_network, f2f_config):
     R_init = so3.exp(omega_init)
     result = solve_f2f(bearings_a, bearings_b, R_init, weights, adjoint=adjoint,
                        max_steps=int(f2f_config["max_steps"]), min_matches=int(f2f_config["min_matches"]))
-    enough = jnp.sum(weights > 0, axis=-1) >= int(f2f_config["min_matches"])
-    # The rotation is supervised wherever F2F's rotation is valid: its strict `success` also
-    # needs a well-posed translation, which would drop exactly the pairs (standing still,
-    # turning on the spot) where the rotation is best determined and matters most.
-    success = result.rotation_valid & enough & jnp.all(jnp.isfinite(result.log_rotation), axis=-1)
+    # The rotation is supervised wherever F2F's rotation is valid (finite, from >= min_matches
+    # valid matches): its strict `success` also needs a well-posed translation, which would drop
+    # exactly the pairs (standing still, turning on the spot) where the rotation is best
+    # determined and matters most.
+    success = result.rotation_valid
     log_rotation = result.log_rotation
     if adjoint == "stop":
         log_rotation = jax.lax.stop_gradient(log_rotation)
