@@ -21,21 +21,22 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run from a checkout
 
 
-def main() -> int:
+def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True)
     parser.add_argument("--data", required=True, help="KITTI-layout root of the test sequences (matches in ROOT/matches)")
     parser.add_argument("--seqs", nargs="*", default=None)
     parser.add_argument("--out", default=None)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
+    from raumvo_jax import odometry
+    from raumvo_jax._atomic import atomic_write_text
     from raumvo_jax.data import open_kitti_sequence, split_names
     from raumvo_jax.eval import evaluate_sequence
     from raumvo_jax.features.cache import load_match_cache
     from raumvo_jax.geometry import se3
     from raumvo_jax.train import load_model
     from raumvo_jax.train.checkpoint import latest_step
-    from raumvo_jax.train.loop import _EvalFrames, evaluate_odometry
 
     names = args.seqs or split_names(args.data, "all")
     sequences = [open_kitti_sequence(args.data, n) for n in names]
@@ -44,6 +45,11 @@ def main() -> int:
         path = os.path.join(args.data, "matches", f"{seq.name}.npz")
         if os.path.isfile(path):
             caches[seq.name] = load_match_cache(path)
+
+    def summary(per_seq):  # a mean is None where a sequence has none (shorter than KITTI's 100 m segments)
+        values = {k: [v[k] for v in per_seq.values()] for k in ("t_err", "r_err", "ate")}
+        return {"sequences": per_seq, **{k: None if None in v else float(np.mean(v)) for k, v in values.items()}}
+
     results = {}
     # constant velocity: unit forward motion, no rotation (the scale is fitted by the 7-DoF alignment)
     per_seq = {}
@@ -53,28 +59,31 @@ def main() -> int:
         T_rel[:, 2, 3] = 1.0
         m = evaluate_sequence(seq.poses, se3.accumulate(T_rel), align="7dof")
         per_seq[seq.name] = {k: m[k] for k in ("t_err", "r_err", "ate")}
-    results["constant_velocity"] = {"sequences": per_seq,
-                                    **{k: float(np.mean([v[k] for v in per_seq.values()])) for k in ("t_err", "r_err", "ate")}}
-    frames = None
-    for which, label, use_f2f in (("simple_mono_vo", "simple_mono_vo", False), ("raumvo", "raumvo_network", False),
-                                  ("raumvo", "raumvo", True)):
+    results["constant_velocity"] = summary(per_seq)
+    # the odometry of `raumvo odometry`, with the settings the run trained with
+    for which, label, mode in (("simple_mono_vo", "simple_mono_vo", "pose_net"), ("raumvo", "raumvo_network", "pose_net"),
+                               ("raumvo", "raumvo", "raumvo")):
         if latest_step(args.run, which) is None:
             continue
         model = load_model(args.run, which)
-        if frames is None:
-            frames = _EvalFrames(sequences, model.image_size, None)
-        ev = evaluate_odometry(model, frames, model.config, caches if use_f2f else None, use_f2f=use_f2f)
-        ev["epoch"] = model.meta.get("epoch")
-        results[label] = ev
+        per_seq, used = {}, []
+        for seq in sequences:
+            seq_mode = mode if seq.name in caches else "pose_net"
+            settings = odometry.OdometrySettings.from_training_config(model.config, mode=seq_mode)
+            result = odometry.run_sequence(seq, model, settings, match_cache=caches.get(seq.name), progress=False)
+            m = evaluate_sequence(seq.poses, result.T_w_cam, align="7dof")
+            per_seq[seq.name] = {k: m[k] for k in ("t_err", "r_err", "ate")}
+            if mode == "raumvo":
+                used.append(result.diagnostics.rotation_source == "f2f")
+        results[label] = {**summary(per_seq), "epoch": model.meta.get("epoch"),
+                          "f2f_success": float(np.mean(np.concatenate(used))) if used else None}
     print(f"{'method':<20} {'t_err %':>8} {'r_err deg/100m':>15} {'ATE m':>8}")
     for label, ev in results.items():
         fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
         print(f"{label:<20} {fmt(ev['t_err']):>8} {fmt(ev['r_err']):>15} {fmt(ev['ate']):>8}")
     line = json.dumps({"learning_check": results, "run": args.run, "data": args.data})
     if args.out:
-        with open(args.out + ".tmp", "w") as f:
-            f.write(line + "\n")
-        os.replace(args.out + ".tmp", args.out)
+        atomic_write_text(args.out, line + "\n")
     print(line)
     return 0
 

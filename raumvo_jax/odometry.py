@@ -89,6 +89,7 @@ class OdometrySettings:
     0.9). max_matches: matches per pair kept (the most confident), padding to a fixed
     size so F2F compiles once. min_matches: fewer confident matches than this and F2F
     (PnP, scale alignment) is not tried for the pair: the pose network is used.
+    f2f_max_steps: Levenberg-Marquardt steps of the default F2F solve.
     """
 
     mode: str = "raumvo"
@@ -98,10 +99,11 @@ class OdometrySettings:
     confidence_threshold: float = 0.9
     max_matches: int = 512
     min_matches: int = 8
+    f2f_max_steps: int = 50
 
     def __post_init__(self):
         check_mode(self.mode, self.f2f_init, self.scale_source)
-        for name in ("batch_size", "max_matches", "min_matches"):
+        for name in ("batch_size", "max_matches", "min_matches", "f2f_max_steps"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"OdometrySettings: '{name}' must be a positive integer, got {value!r}")
@@ -109,6 +111,24 @@ class OdometrySettings:
             raise ValueError(
                 f"OdometrySettings: 'confidence_threshold' must be in [0, 1], got {self.confidence_threshold!r}"
             )
+
+    @classmethod
+    def from_training_config(cls, config: dict, **changes) -> "OdometrySettings":
+        """The settings a training run used (its resolved config dict), with ``changes`` on top.
+
+        The matches as the training loader keeps them (``data.max_matches``,
+        ``data.match_threshold``), F2F as the training step solves it (``f2f.min_matches``,
+        ``f2f.max_steps``), pairs per call ``eval.batch_size``; ``mode`` and the rest from
+        ``changes`` (defaults otherwise). The training loop's per-epoch evaluation uses these.
+        """
+        settings = {
+            "batch_size": int(config["eval"]["batch_size"]),
+            "max_matches": int(config["data"]["max_matches"]),
+            "confidence_threshold": float(config["data"]["match_threshold"]),
+            "min_matches": int(config["f2f"]["min_matches"]),
+            "f2f_max_steps": int(config["f2f"]["max_steps"]),
+        }
+        return cls(**{**settings, **changes})
 
 
 def check_mode(mode: str, f2f_init: str = "pose_net", scale_source: str = "f2f") -> None:
@@ -594,7 +614,8 @@ def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
         K = np.asarray(K, np.float64)
 
         if mode in MODES_USING_F2F:
-            solver = f2f_solver or _default_f2f_solver(min_matches=settings.min_matches)
+            solver = f2f_solver or _default_f2f_solver(max_steps=settings.f2f_max_steps,
+                                                       min_matches=settings.min_matches)
             t0 = time.perf_counter()
             if settings.f2f_init == "constant":
                 f2f = _solve_f2f_constant(solver, kp_a, kp_b, weights, K, enough, progress)

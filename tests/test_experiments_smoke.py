@@ -140,3 +140,21 @@ def test_world_root_runs_on_a_world_rendered_beforehand(work, tmp_path):
                                    "--no-progress"])
     assert list(result["scores"]["Simple-Mono-VO"]["sequences"]) == ["09"]  # the world's test split
     assert "not comparable" in (tmp_path / "gt_substitution.md").read_text()
+
+
+def test_learning_check_scores_each_checkpoint_against_constant_velocity(work, tmp_path, capsys):
+    import _common
+
+    learning_check = __import__("learning_check")
+    root, checkpoint = _common.prepare_synthetic(work / "smoke", _common.WORLDS["smoke"], progress=False)
+    out = tmp_path / "check.json"
+    assert learning_check.main(["--run", checkpoint, "--data", root, "--seqs", "09", "--out", str(out)]) == 0
+    assert "constant_velocity" in capsys.readouterr().out
+    record = json.loads(out.read_text())["learning_check"]
+    assert set(record) == {"constant_velocity", "simple_mono_vo", "raumvo_network", "raumvo"}
+    assert record["raumvo"]["f2f_success"] > 0  # the smoke world has matches: F2F's rotations were used
+    assert record["raumvo_network"]["f2f_success"] is None
+    for label, scores in record.items():
+        assert scores["ate"] >= 0 and set(scores["sequences"]) == {"09"}, label
+    # the straight constant-velocity line and the network's trajectories are different estimates
+    assert record["constant_velocity"]["ate"] != record["raumvo"]["ate"]

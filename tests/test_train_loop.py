@@ -197,3 +197,43 @@ def test_two_devices_give_the_same_step_as_one(tmp_path):
     # checked through its norm above; nearly all parameters agree to 1e-7 (0.1 % of the step).
     assert np.mean(diffs <= 1e-7) > 0.999, np.mean(diffs <= 1e-7)
     assert diffs.max() <= 2 * lr, diffs.max()
+
+
+def test_epoch_evaluation_is_the_odometry_of_the_cli_with_the_runs_settings(full_run, world, config, tmp_path):
+    """The loop's per-epoch odometry (network alone and with F2F) = ``raumvo odometry`` on the same model.
+
+    Before there was one path, the loop solved F2F with code and settings of its own: it and
+    ``raumvo_jax.odometry`` gave different numbers for the same checkpoint.
+    """
+    from raumvo_jax import odometry
+    from raumvo_jax.data import open_kitti_sequence
+    from raumvo_jax.eval import evaluate_sequence
+    from raumvo_jax.features import build_match_cache, get_matcher, load_match_cache
+    from raumvo_jax.train.loop import _EvalFrames, evaluate_odometry
+
+    workdir, _ = full_run
+    model = load_model(workdir, "raumvo")
+    config = apply_overrides(config, ["f2f.max_steps=20"])  # smoke's 5 steps leave most of these solves unconverged
+    cache = load_match_cache(build_match_cache(world, "00", get_matcher("sift", max_keypoints=300), image_size=(64, 32),
+                                               out_dir=tmp_path / "matches", progress=False))
+    seq = open_kitti_sequence(world, "00")
+    n = config["eval"]["max_frames"]  # the loop evaluates the first n frames
+    got = evaluate_odometry(model, _EvalFrames([seq], model.image_size, n), config, {"00": cache}, use_f2f=True)
+    assert set(got["network"]) == {"sequences", "t_err", "r_err", "ate", "f2f_success"}
+
+    for mode, expected in (("raumvo", got), ("pose_net", got["network"])):
+        settings = odometry.OdometrySettings.from_training_config(config, mode=mode)
+        assert (settings.f2f_max_steps, settings.min_matches) == (config["f2f"]["max_steps"], config["f2f"]["min_matches"])
+        assert (settings.max_matches, settings.batch_size) == (config["data"]["max_matches"], config["eval"]["batch_size"])
+        result = odometry.run_sequence(seq, model, settings, match_cache=cache, progress=False)
+        # pairs are independent (eval-mode networks, per-pair solves): the first n frames' chain is the same
+        metrics = evaluate_sequence(seq.poses, result.T_w_cam[:n], align="7dof", frames=np.arange(n))
+        if mode == "raumvo":
+            used = result.diagnostics.rotation_source[: n - 1] == "f2f"
+            assert 0.0 < got["f2f_success"] == pytest.approx(float(np.mean(used)))  # the F2F path did run
+            assert got["network"]["ate"] != pytest.approx(got["ate"], rel=1e-9)
+        for key in ("t_err", "r_err", "ate"):
+            if expected[key] is None:
+                assert metrics[key] is None, (mode, key)
+            else:
+                assert expected[key] == pytest.approx(float(metrics[key]), rel=1e-6), (mode, key)

@@ -99,86 +99,59 @@ class _EvalFrames:
             self.frames[seq.name] = np.stack([resize_image(seq.image(i), image_size) for i in range(n)])
 
 
-def _f2f_rotations(omega_net, keypoints_a, keypoints_b, weights, K, f2f_config):
-    from raumvo_jax.f2f import bearings_from_matches, solve_f2f
-    from raumvo_jax.geometry import so3
-
-    bearings_a = bearings_from_matches(keypoints_a, K)
-    bearings_b = bearings_from_matches(keypoints_b, K)
-    result = solve_f2f(bearings_a, bearings_b, so3.exp(omega_net), weights, adjoint="stop",
-                       max_steps=int(f2f_config["max_steps"]), min_matches=int(f2f_config["min_matches"]))
-    # rotation_valid (finite, from >= min_matches valid matches), not the strict success (which
-    # also needs a well-posed translation): as raumvo_jax.odometry and the training step.
-    ok = result.rotation_valid
-    return jnp.where(ok[:, None], result.log_rotation, omega_net), ok
-
-
-_F2F_CACHE: dict = {}
-
-
-def _f2f_function(f2f_config):
-    key = json.dumps(f2f_config, sort_keys=True)
-    if key not in _F2F_CACHE:
-        _F2F_CACHE[key] = jax.jit(lambda *a: _f2f_rotations(*a, f2f_config))
-    return _F2F_CACHE[key]
-
-
 def evaluate_odometry(model, eval_frames: _EvalFrames, config: dict, caches=None, use_f2f: bool = False) -> dict:
-    """Chain the pose network's motions over each evaluation sequence; KITTI metrics against ground truth.
+    """Odometry of each evaluation sequence with the run's settings; KITTI metrics (7-DoF) against ground truth.
 
-    With ``use_f2f`` and ``caches`` (``{sequence name: MatchCache}``) F2F's rotation replaces the
-    network's where F2F succeeds.
-    Returns ``{"sequences": {name: metrics}, "t_err": mean, "r_err": mean, "f2f_success": fraction}``.
+    One path with ``raumvo odometry``: :func:`raumvo_jax.odometry.run_odometry` in mode
+    ``pose_net`` (the pose network chained), or, with ``use_f2f`` for a sequence that has a match
+    cache in ``caches`` (``{sequence name: MatchCache}``), mode ``raumvo`` (F2F's rotation where it
+    is valid), with ``OdometrySettings.from_training_config(config)``.
+    Returns ``{"sequences": {name: metrics}, "t_err": mean, "r_err": mean, "ate": mean,
+    "f2f_success": fraction of pairs whose rotation is F2F's (None without F2F)}``; with
+    ``use_f2f`` also ``"network"``: the same for the pose network's own rotations, from the same
+    network pass.
     """
-    from raumvo_jax.data import prepare_matches
+    from raumvo_jax import odometry
     from raumvo_jax.eval import evaluate_sequence
     from raumvo_jax.geometry import camera, se3
 
-    batch = int(config["eval"]["batch_size"])
-    width, height = model.image_size
-    per_sequence, successes = {}, []
-    f2f_fn = _f2f_function(config["f2f"]) if use_f2f else None
+    size = tuple(int(v) for v in model.image_size)
+    per_sequence, network, from_f2f = {}, {}, []
+
+    def scores(seq, T_w_cam, n):
+        metrics = evaluate_sequence(seq.poses, T_w_cam, align="7dof", frames=np.arange(n))
+        return {k: (None if v is None else float(v)) for k, v in metrics.items()
+                if isinstance(v, (int, float, np.floating, np.integer)) or v is None}
+
     for seq in eval_frames.sequences:
         if seq.poses is None:
             continue
         frames = eval_frames.frames[seq.name]
         n = len(frames)
-        K = np.asarray(camera.resize_intrinsics(seq.K, seq.image_size, (width, height)), np.float32)
         cache = caches.get(seq.name) if (use_f2f and caches is not None) else None
-        vectors = []
-        for start in range(0, n - 1, batch):
-            stop = min(start + batch, n - 1)
-            a = frames[start:stop].astype(np.float32) / 255.0
-            b = frames[start + 1:stop + 1].astype(np.float32) / 255.0
-            count = stop - start
-            if count < batch:  # pad to one compiled shape
-                a = np.concatenate([a, np.repeat(a[-1:], batch - count, 0)])
-                b = np.concatenate([b, np.repeat(b[-1:], batch - count, 0)])
-            out = np.asarray(model.predict_pose(a, b), np.float64)[:count]
-            if cache is not None:
-                N = int(config["data"]["max_matches"])
-                mats = [prepare_matches(cache.pair(int(seq.frame_ids[i])), tuple(cache.image_size), (width, height),
-                                        N, float(config["data"]["match_threshold"])) for i in range(start, stop)]
-                mats += [mats[-1]] * (batch - count)
-                ka = np.stack([m[0] for m in mats])
-                kb = np.stack([m[1] for m in mats])
-                w = np.stack([m[2] for m in mats])
-                omega_in = np.concatenate([out[:, 3:], np.repeat(out[-1:, 3:], batch - count, 0)]).astype(np.float32)
-                omega, ok = f2f_fn(jnp.asarray(omega_in), jnp.asarray(ka), jnp.asarray(kb), jnp.asarray(w),
-                                   jnp.asarray(np.repeat(K[None], batch, 0)))
-                out[:, 3:] = np.asarray(omega, np.float64)[:count]
-                successes.append(np.asarray(ok)[:count])
-            vectors.append(out)
-        T_rel = se3.from_pose_vector(np.concatenate(vectors))
-        T_w_pred = se3.accumulate(T_rel)
-        metrics = evaluate_sequence(seq.poses, T_w_pred, align="7dof", frames=np.arange(n))
-        per_sequence[seq.name] = {k: (None if v is None else float(v)) for k, v in metrics.items()
-                                  if isinstance(v, (int, float, np.floating, np.integer)) or v is None}
-    def mean(key):
-        values = [m.get(key) for m in per_sequence.values()]
-        return None if not values or any(v is None for v in values) else float(np.mean(values))
-    return {"sequences": per_sequence, "t_err": mean("t_err"), "r_err": mean("r_err"), "ate": mean("ate"),
-            "f2f_success": float(np.mean(np.concatenate(successes))) if successes else None}
+        settings = odometry.OdometrySettings.from_training_config(config, mode="pose_net" if cache is None else "raumvo")
+        K = np.asarray(camera.resize_intrinsics(np.asarray(seq.K, np.float64), tuple(seq.image_size), size))
+        frame_ids = np.asarray(seq.frame_ids)
+        result = odometry.run_odometry(
+            seq.name, n, lambda i, frames=frames: frames[i].astype(np.float32) / np.float32(255.0),
+            model.predict_pose, settings, K=K,
+            pair_matches=None if cache is None else (lambda p, cache=cache, ids=frame_ids: cache.pair(int(ids[p]))),
+            match_size=None if cache is None else tuple(int(v) for v in cache.image_size))
+        per_sequence[seq.name] = scores(seq, result.T_w_cam, n)
+        if use_f2f:
+            network[seq.name] = scores(seq, odometry.chain(se3.from_pose_vector(result.pose_vectors)), n)
+            from_f2f.append(result.diagnostics.rotation_source == "f2f")
+
+    def summary(by_sequence):
+        def mean(key):
+            values = [m.get(key) for m in by_sequence.values()]
+            return None if not values or any(v is None for v in values) else float(np.mean(values))
+        return {"sequences": by_sequence, "t_err": mean("t_err"), "r_err": mean("r_err"), "ate": mean("ate")}
+
+    out = {**summary(per_sequence), "f2f_success": float(np.mean(np.concatenate(from_f2f))) if from_f2f else None}
+    if use_f2f:
+        out["network"] = {**summary(network), "f2f_success": None}
+    return out
 
 
 # ----------------------------------------------------------------------------- run folder
@@ -348,7 +321,7 @@ def train(config: dict, data_root, workdir, *, overwrite: bool = False, stop_aft
                     by_name = None if caches is None else {s.name: c for s, c in zip(sequences, caches)}
                     evaluation = evaluate_odometry(model, eval_frames, config, by_name, use_f2f=use_f2f)
                     if use_f2f:
-                        record["eval_network"] = evaluate_odometry(model, eval_frames, config)
+                        record["eval_network"] = evaluation.pop("network")
                     record["eval"] = evaluation
                     t_err = evaluation["t_err"] if evaluation["t_err"] is not None else evaluation["ate"]
                 t_err = distributed.broadcast_from_primary(t_err)
