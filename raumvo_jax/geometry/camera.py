@@ -206,23 +206,28 @@ def pixel_grid(height: int, width: int, dtype="float32", *, xp=np):
     return xp.stack([u, v], axis=-1)
 
 
+def _batched_intrinsics(fn: str, name: str, values, size: int, K):
+    """Check ``values`` (B, ..., size) against K (B, 3, 3); fx, fy, cx, cy shaped to broadcast over ``...``."""
+    check_trailing(fn, name, values, (size,))
+    check_trailing(fn, "K", K, (3, 3), batch="B")
+    if values.ndim < 2 or values.shape[0] != K.shape[0]:
+        raise ValueError(
+            f"{fn}: '{name}' must have shape (B, ..., {size}) with B = {K.shape[0]} "
+            f"(the batch of 'K'), got {tuple(values.shape)}"
+        )
+    expand = (slice(None),) + (None,) * (values.ndim - 2)
+    return tuple(p[expand] for p in intrinsics_params(K))
+
+
 def bearings_from_pixels(pixels, K, normalize: bool = True):
     """Rays ``K^-1 [u, v, 1]`` of pixels (B, ..., 2) with K (B, 3, 3) -> (B, ..., 3).
 
     Unit vectors when ``normalize`` (bearing vectors), else with z = 1.
     """
     xp = namespace(pixels, K)
-    check_trailing("camera.bearings_from_pixels", "pixels", pixels, (2,))
-    check_trailing("camera.bearings_from_pixels", "K", K, (3, 3), batch="B")
-    if pixels.ndim < 2 or pixels.shape[0] != K.shape[0]:
-        raise ValueError(
-            f"camera.bearings_from_pixels: 'pixels' must have shape (B, ..., 2) with B = {K.shape[0]} "
-            f"(the batch of 'K'), got {tuple(pixels.shape)}"
-        )
-    fx, fy, cx, cy = intrinsics_params(K)
-    expand = (slice(None),) + (None,) * (pixels.ndim - 2)
-    x = (pixels[..., 0] - cx[expand]) / fx[expand]
-    y = (pixels[..., 1] - cy[expand]) / fy[expand]
+    fx, fy, cx, cy = _batched_intrinsics("camera.bearings_from_pixels", "pixels", pixels, 2, K)
+    x = (pixels[..., 0] - cx) / fx
+    y = (pixels[..., 1] - cy) / fy
     rays = xp.stack([x, y, xp.ones_like(x)], axis=-1)
     if normalize:
         rays = rays / xp.sqrt(xp.sum(rays * rays, axis=-1, keepdims=True))
@@ -254,17 +259,9 @@ def project(points, K, min_depth: float = 1e-3):
     instead (finite values and gradients); mask them with the returned depth.
     """
     xp = namespace(points, K)
-    check_trailing("camera.project", "points", points, (3,))
-    check_trailing("camera.project", "K", K, (3, 3), batch="B")
-    if points.ndim < 2 or points.shape[0] != K.shape[0]:
-        raise ValueError(
-            f"camera.project: 'points' must have shape (B, ..., 3) with B = {K.shape[0]} "
-            f"(the batch of 'K'), got {tuple(points.shape)}"
-        )
-    fx, fy, cx, cy = intrinsics_params(K)
-    expand = (slice(None),) + (None,) * (points.ndim - 2)
+    fx, fy, cx, cy = _batched_intrinsics("camera.project", "points", points, 3, K)
     z = points[..., 2]
     z_safe = xp.where(z > min_depth, z, xp.full_like(z, min_depth))
-    u = fx[expand] * points[..., 0] / z_safe + cx[expand]
-    v = fy[expand] * points[..., 1] / z_safe + cy[expand]
+    u = fx * points[..., 0] / z_safe + cx
+    v = fy * points[..., 1] / z_safe + cy
     return xp.stack([u, v], axis=-1), z
