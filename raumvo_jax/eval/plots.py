@@ -39,6 +39,14 @@ def _figure(size) -> Figure:
     return fig
 
 
+def _label(ax, xlabel: str, ylabel: str, legend: str = "best") -> None:
+    """The look every plot of this module shares: axis labels, a light grid, a legend."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(loc=legend)
+
+
 def _save(fig, path) -> str:
     path = os.fspath(path)
     with atomic_path(path, suffix=".png") as tmp:
@@ -57,10 +65,7 @@ def plot_trajectories(T_w_gt, estimates: Mapping[str, np.ndarray], path, *, titl
         ax.plot(poses[:, 0, 3], poses[:, 2, 3], lw=1.2, label=label)
     ax.plot(gt[0, 0, 3], gt[0, 2, 3], "o", color="black", ms=6, label="start")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="best")
+    _label(ax, "x (m)", "z (m)")
     if title:
         ax.set_title(title)
     return _save(fig, path)
@@ -76,14 +81,10 @@ def plot_segment_errors(per_length: Mapping[str, dict], path, *, title: str | No
         r = [np.nan if table[str(n)]["r_err"] is None else table[str(n)]["r_err"] for n in SEGMENT_LENGTHS]
         ax_t.plot(lengths, t, "s-", label=label)
         ax_r.plot(lengths, r, "s-", label=label)
-    ax_t.set_ylabel("translation error (%)")
-    ax_r.set_ylabel("rotation error (deg / 100 m)")
-    for ax in (ax_t, ax_r):
-        ax.set_xlabel("segment length (m)")
+    for ax, ylabel in ((ax_t, "translation error (%)"), (ax_r, "rotation error (deg / 100 m)")):
         ax.set_xticks(lengths)
         ax.set_ylim(bottom=0)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="best")
+        _label(ax, "segment length (m)", ylabel)
     if title:
         fig.suptitle(title)
     return _save(fig, path)
@@ -96,11 +97,8 @@ def plot_rotation_errors(evaluations: Mapping[str, object], path, *, title: str 
     for label, ev in evaluations.items():
         (line,) = ax.plot(ev.rpe_frames, ev.rpe_rot, lw=0.8, label=f"{label} (mean {np.mean(ev.rpe_rot):.3f} deg)")
         ax.axhline(float(np.mean(ev.rpe_rot)), color=line.get_color(), ls="--", lw=1.0)
-    ax.set_xlabel("frame")
-    ax.set_ylabel("rotation error, frame to frame (deg)")
     ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper right")
+    _label(ax, "frame", "rotation error, frame to frame (deg)", legend="upper right")
     if title:
         ax.set_title(title)
     return _save(fig, path)
