@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", default="raumvo", choices=odometry.MODES)
     parser.add_argument("--f2f-init", default="pose_net", choices=odometry.F2F_INITS,
                         help="where F2F starts (the paper: the pose network's rotation)")
+    parser.add_argument("--f2f-robust", default=None, metavar="MODE",
+                        help="robust F2F for matches with outliers: consensus (MSAC + reweighting), huber, cauchy "
+                             "or biweight (default: the paper's plain solve)")
     parser.add_argument("--scale-source", default="f2f", choices=odometry.SCALE_SOURCES,
                         help="translation direction scaled in --mode scale_aligned")
     parser.add_argument("--matches", default=None,
@@ -73,7 +76,7 @@ def _open_sources(args):
 def run(args) -> int:
     settings = odometry.OdometrySettings(mode=args.mode, f2f_init=args.f2f_init, scale_source=args.scale_source,
                                          batch_size=args.batch_size, max_matches=args.max_matches,
-                                         confidence_threshold=args.confidence)
+                                         confidence_threshold=args.confidence, f2f_robust=args.f2f_robust)
     if args.stride < 1:
         raise UserError(f"--stride must be >= 1, got {args.stride}")
     odometry.check_estimators(settings)

@@ -54,6 +54,7 @@ __all__ = [
     "PairDiagnostics",
     "OdometryResult",
     "check_mode",
+    "check_robust",
     "check_estimators",
     "pad_matches",
     "network_frame",
@@ -89,7 +90,9 @@ class OdometrySettings:
     0.9). max_matches: matches per pair kept (the most confident), padding to a fixed
     size so F2F compiles once. min_matches: fewer confident matches than this and F2F
     (PnP, scale alignment) is not tried for the pair: the pose network is used.
-    f2f_max_steps: Levenberg-Marquardt steps of the default F2F solve.
+    f2f_max_steps: Levenberg-Marquardt steps of the default F2F solve. f2f_robust: None (the
+    paper's plain solve) or a name of ``raumvo_jax.f2f.ROBUST_MODES`` (``"consensus"``: MSAC plus
+    reweighting, for matches with outliers).
     """
 
     mode: str = "raumvo"
@@ -100,9 +103,11 @@ class OdometrySettings:
     max_matches: int = 512
     min_matches: int = 8
     f2f_max_steps: int = 50
+    f2f_robust: str | None = None
 
     def __post_init__(self):
         check_mode(self.mode, self.f2f_init, self.scale_source)
+        check_robust(self.f2f_robust)
         for name in ("batch_size", "max_matches", "min_matches", "f2f_max_steps"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or value < 1:
@@ -127,8 +132,17 @@ class OdometrySettings:
             "confidence_threshold": float(config["data"]["match_threshold"]),
             "min_matches": int(config["f2f"]["min_matches"]),
             "f2f_max_steps": int(config["f2f"]["max_steps"]),
+            "f2f_robust": config["f2f"].get("robust"),  # runs from before the key: the plain solve
         }
         return cls(**{**settings, **changes})
+
+
+def check_robust(robust) -> None:
+    """Raise ``ValueError`` unless ``robust`` is None or a name of ``raumvo_jax.f2f.ROBUST_MODES``."""
+    from raumvo_jax.f2f import ROBUST_MODES
+
+    if robust is not None and robust not in ROBUST_MODES:
+        raise ValueError(f"F2F robust mode must be None or one of {ROBUST_MODES}, got {robust!r}")
 
 
 def check_mode(mode: str, f2f_init: str = "pose_net", scale_source: str = "f2f") -> None:
@@ -407,10 +421,10 @@ def predict_pose_vectors(frame: Callable[[int], np.ndarray], num_frames: int,
 # ----------------------------------------------------------------------------- the modes
 
 @functools.lru_cache(maxsize=8)
-def _default_f2f_solver(max_steps: int = 50, min_matches: int = 8):
+def _default_f2f_solver(max_steps: int = 50, min_matches: int = 8, robust: str | None = None):
     """A jitted ``(kp_a, kp_b, weights, K, R_init) -> dict`` over the F2F solve (batched).
 
-    Inference only: ``adjoint="stop"`` (nothing is differentiated).
+    Inference only: ``adjoint="stop"`` (nothing is differentiated). ``robust``: see ``solve_f2f``.
     """
     import jax
 
@@ -420,7 +434,8 @@ def _default_f2f_solver(max_steps: int = 50, min_matches: int = 8):
     def solve(keypoints_a, keypoints_b, weights, K, R_init):
         f_a = bearings_from_matches(keypoints_a, K)
         f_b = bearings_from_matches(keypoints_b, K)
-        res = solve_f2f(f_a, f_b, R_init, weights, adjoint="stop", max_steps=max_steps, min_matches=min_matches)
+        res = solve_f2f(f_a, f_b, R_init, weights, adjoint="stop", max_steps=max_steps, min_matches=min_matches,
+                        robust=robust)
         return {
             "rotation": res.rotation,
             "translation": res.translation,
@@ -615,7 +630,7 @@ def run_odometry(name: str, num_frames: int, frame: Callable[[int], np.ndarray],
 
         if mode in MODES_USING_F2F:
             solver = f2f_solver or _default_f2f_solver(max_steps=settings.f2f_max_steps,
-                                                       min_matches=settings.min_matches)
+                                                       min_matches=settings.min_matches, robust=settings.f2f_robust)
             t0 = time.perf_counter()
             if settings.f2f_init == "constant":
                 f2f = _solve_f2f_constant(solver, kp_a, kp_b, weights, K, enough, progress)

@@ -97,6 +97,10 @@ def test_settings_reject_unknown_modes_and_bad_numbers():
         odometry.OdometrySettings(f2f_init="zero")
     with pytest.raises(ValueError, match="batch_size"):
         odometry.OdometrySettings(batch_size=0)
+    with pytest.raises(ValueError, match="f2f_max_steps"):
+        odometry.OdometrySettings(f2f_max_steps=0)
+    with pytest.raises(ValueError, match="robust mode.*'ransac'"):
+        odometry.OdometrySettings(f2f_robust="ransac")
 
 
 class _IndexOracle:
@@ -416,3 +420,29 @@ def test_depth_modes_with_the_real_baselines_recover_metric_motion(mode, scale_s
         assert list(res.diagnostics.rotation_source) == ["f2f"] * 4
     np.testing.assert_allclose(np.asarray(so3.angle(np.swapaxes(res.T_rel[:, :3, :3], -1, -2) @ T_true[:, :3, :3])),
                                0, atol=2e-3)
+
+
+def test_robust_f2f_setting_reaches_the_solve_and_resists_outliers():
+    """30 % of the matches are outliers: the plain solve (the paper's) is pulled off, the consensus is not."""
+    from raumvo_jax.f2f import synthetic
+
+    rng = np.random.default_rng(12)
+    scenes = synthetic.make_two_view_scenes(4, 150, rng=rng, width=640, height=192, focal=360.0, motion="car",
+                                            max_angle_deg=3.0, noise_px=0.3, outlier_fraction=0.3)
+    T_w = odometry.chain(se3.from_rotation_translation(scenes.R_a_b, scenes.t_a_b))
+    oracle = _IndexOracle(T_w)
+
+    def pair_matches(i):
+        return Matches(scenes.keypoints_a[i].astype(np.float32), scenes.keypoints_b[i].astype(np.float32),
+                       np.ones(150, np.float32))
+
+    errors = {}
+    for robust in (None, "consensus"):
+        settings = odometry.OdometrySettings(mode="raumvo", f2f_init="identity", batch_size=4, max_matches=160,
+                                             f2f_robust=robust)
+        res = odometry.run_odometry("s", 5, _painted_frames(5, []), oracle, settings, K=scenes.K[0],
+                                    pair_matches=pair_matches)
+        assert list(res.diagnostics.rotation_source) == ["f2f"] * 4
+        errors[robust] = synthetic.rotation_error_deg(res.T_rel[:, :3, :3], scenes.R_a_b)
+    assert np.all(errors["consensus"] < 0.2), errors
+    assert np.median(errors[None]) > 3 * np.median(errors["consensus"]), errors

@@ -145,3 +145,11 @@ def test_f2f_rotation_supervises_pure_rotation_pairs():
     l1 = np.abs(omega_gt).sum(-1)[0]
     np.testing.assert_allclose(float(loss), l1.mean(), atol=2e-3)
     assert abs(float(loss) - l1[1]) > 5e-3
+
+
+def test_unknown_f2f_robust_mode_is_refused_before_work():
+    from raumvo_jax.train.config import apply_overrides
+
+    config = apply_overrides(load_config(CONFIGS / "smoke.py"), ["f2f.robust='ransac'"])
+    with pytest.raises(ValueError, match="f2f.robust.*'ransac'"):
+        make_train_step(config, 2)

@@ -38,6 +38,7 @@ def get_config() -> dict:
             "adjoint": "stop",                 # stop | implicit | unrolled
             "max_steps": 20,
             "min_matches": 8,                  # fewer weighted matches: pair masked out
+            "robust": None,                    # None (the paper) | huber | cauchy | biweight | consensus
         },
         "optim": {
             "learning_rate": 1e-4,

@@ -2,6 +2,7 @@
 
 Public API (stable; names may grow):
 - :func:`solve_f2f` -> :class:`F2FResult`, :class:`Robust` (optional robust kernel);
+  ``ROBUST_MODES``: the names ``solve_f2f``'s ``robust`` takes;
 - starts: :func:`identity_start`, :func:`rotation_start` (pose network),
   :func:`constant_motion_start`;
 - inputs: :func:`bearings_from_matches`, :func:`weights_from_confidence`;
@@ -13,6 +14,7 @@ Public API (stable; names may grow):
 
 from raumvo_jax.f2f._bearings import bearings_from_matches, weights_from_confidence
 from raumvo_jax.f2f._solve import (
+    KERNELS,
     F2FResult,
     Robust,
     constant_motion_start,
@@ -24,7 +26,10 @@ from raumvo_jax.f2f._solve import (
     solve_f2f,
 )
 
+ROBUST_MODES = (*KERNELS, "consensus")  # names of solve_f2f's `robust` (besides None and a Robust)
+
 __all__ = [
+    "ROBUST_MODES",
     "F2FResult",
     "Robust",
     "solve_f2f",

@@ -70,7 +70,8 @@ def _f2f_rotation(batch, omega_network, f2f_config):
         omega_init = jax.lax.stop_gradient(omega_init)
     R_init = so3.exp(omega_init)
     result = solve_f2f(bearings_a, bearings_b, R_init, weights, adjoint=adjoint,
-                       max_steps=int(f2f_config["max_steps"]), min_matches=int(f2f_config["min_matches"]))
+                       max_steps=int(f2f_config["max_steps"]), min_matches=int(f2f_config["min_matches"]),
+                       robust=f2f_config.get("robust"))
     # The rotation is supervised wherever F2F's rotation is valid (finite, from >= min_matches
     # valid matches): its strict `success` also needs a well-posed translation, which would drop
     # exactly the pairs (standing still, turning on the spot) where the rotation is best
@@ -104,6 +105,12 @@ def make_loss_fn(config: dict, phase: int):
     f2f_config = config["f2f"]
     if f2f_config["adjoint"] not in F2F_ADJOINTS:
         raise ValueError(f"config f2f.adjoint must be one of {F2F_ADJOINTS}, got {f2f_config['adjoint']!r}")
+    from raumvo_jax.odometry import check_robust
+
+    try:
+        check_robust(f2f_config.get("robust"))
+    except ValueError as exc:
+        raise ValueError(f"config f2f.robust: {exc}") from None
     use_consistency = phase == 2 and weights["consistency"] != 0
     use_rotation = phase == 2 and weights["rotation"] != 0
 
