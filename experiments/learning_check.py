@@ -5,6 +5,7 @@ checkpoint with F2F rotations from the match cache) and the phase-2 network alon
 constant-velocity baseline (the same forward motion every frame: a straight line, 7-DoF aligned).
 
     python experiments/learning_check.py --run RUN --data TEST_ROOT [--seqs 09 10] [--out result.json]
+        [--f2f-robust consensus]
 
 Prints a table and one JSON line.
 """
@@ -27,6 +28,8 @@ def main(argv=None) -> int:
     parser.add_argument("--data", required=True, help="KITTI-layout root of the test sequences (matches in ROOT/matches)")
     parser.add_argument("--seqs", nargs="*", default=None)
     parser.add_argument("--out", default=None)
+    parser.add_argument("--f2f-robust", default=None, metavar="MODE",
+                        help="F2F's robust mode at inference (e.g. consensus); default: the run's f2f.robust")
     args = parser.parse_args(argv)
 
     from raumvo_jax import odometry
@@ -69,7 +72,8 @@ def main(argv=None) -> int:
         per_seq, used = {}, []
         for seq in sequences:
             seq_mode = mode if seq.name in caches else "pose_net"
-            settings = odometry.OdometrySettings.from_training_config(model.config, mode=seq_mode)
+            changes = {} if args.f2f_robust is None else {"f2f_robust": args.f2f_robust}
+            settings = odometry.OdometrySettings.from_training_config(model.config, mode=seq_mode, **changes)
             result = odometry.run_sequence(seq, model, settings, match_cache=caches.get(seq.name), progress=False)
             m = evaluate_sequence(seq.poses, result.T_w_cam, align="7dof")
             per_seq[seq.name] = {k: m[k] for k in ("t_err", "r_err", "ate")}
@@ -81,7 +85,7 @@ def main(argv=None) -> int:
     for label, ev in results.items():
         fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
         print(f"{label:<20} {fmt(ev['t_err']):>8} {fmt(ev['r_err']):>15} {fmt(ev['ate']):>8}")
-    line = json.dumps({"learning_check": results, "run": args.run, "data": args.data})
+    line = json.dumps({"learning_check": results, "run": args.run, "data": args.data, "f2f_robust": args.f2f_robust})
     if args.out:
         atomic_write_text(args.out, line + "\n")
     print(line)

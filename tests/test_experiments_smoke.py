@@ -154,6 +154,7 @@ def test_learning_check_scores_each_checkpoint_against_constant_velocity(work, t
     assert set(record) == {"constant_velocity", "simple_mono_vo", "raumvo_network", "raumvo"}
     assert record["raumvo"]["f2f_success"] > 0  # the smoke world has matches: F2F's rotations were used
     assert record["raumvo_network"]["f2f_success"] is None
+    assert json.loads(out.read_text())["f2f_robust"] is None  # the run's own (plain) F2F
     for label, scores in record.items():
         assert scores["ate"] >= 0 and set(scores["sequences"]) == {"09"}, label
     # the straight constant-velocity line and the network's trajectories are different estimates
