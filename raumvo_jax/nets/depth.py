@@ -12,11 +12,13 @@ with encoder feature i - 1 (when i > 0), 3x3 conv + ELU; channels
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
 import jax.numpy as jnp
 
+from raumvo_jax.nets.conv import conv_general_dilated_for
 from raumvo_jax.nets.resnet import ResNet18Encoder
 
 __all__ = ["DepthNet", "DepthDecoder", "disparity_to_depth", "Conv3x3Reflect"]
@@ -29,11 +31,13 @@ class Conv3x3Reflect(nn.Module):
 
     features: int
     dtype: Any = jnp.float32
+    conv_weight_grad: str = "xla"
 
     @nn.compact
     def __call__(self, x):
         x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
-        return nn.Conv(self.features, (3, 3), padding="VALID", dtype=self.dtype, name="conv")(x)
+        return nn.Conv(self.features, (3, 3), padding="VALID", dtype=self.dtype, name="conv",
+                       conv_general_dilated=conv_general_dilated_for(self.conv_weight_grad))(x)
 
 
 def _upsample2(x):
@@ -46,17 +50,19 @@ class DepthDecoder(nn.Module):
 
     channels: tuple = DECODER_CHANNELS
     dtype: Any = jnp.float32
+    conv_weight_grad: str = "xla"
 
     @nn.compact
     def __call__(self, features):
+        conv = functools.partial(Conv3x3Reflect, dtype=self.dtype, conv_weight_grad=self.conv_weight_grad)
         x = features[-1]
         for i in range(4, -1, -1):
-            x = nn.elu(Conv3x3Reflect(self.channels[i], self.dtype, name=f"upconv_{i}_0")(x))
+            x = nn.elu(conv(self.channels[i], name=f"upconv_{i}_0")(x))
             x = _upsample2(x)
             if i > 0:
                 x = jnp.concatenate([x, features[i - 1].astype(x.dtype)], axis=-1)
-            x = nn.elu(Conv3x3Reflect(self.channels[i], self.dtype, name=f"upconv_{i}_1")(x))
-        x = Conv3x3Reflect(1, self.dtype, name="dispconv_0")(x)
+            x = nn.elu(conv(self.channels[i], name=f"upconv_{i}_1")(x))
+        x = conv(1, name="dispconv_0")(x)
         return nn.sigmoid(x.astype(jnp.float32))
 
 
@@ -64,18 +70,21 @@ class DepthNet(nn.Module):
     """images (B, H, W, 3) in [0, 1] (H, W multiples of 32) -> disparity (B, H, W, 1) float32 in (0, 1).
 
     ``stage_sizes`` / ``width_divisor``: smaller networks for tests (defaults: Monodepth2's).
+    ``conv_weight_grad``: "xla" | "onednn", the code of the kernel gradients (:mod:`raumvo_jax.nets.conv`).
     """
 
     dtype: Any = jnp.float32
     stage_sizes: tuple = (2, 2, 2, 2)
     width_divisor: int = 1
+    conv_weight_grad: str = "xla"
 
     @nn.compact
     def __call__(self, images, train: bool = False):
         features = ResNet18Encoder(3, tuple(self.stage_sizes), self.width_divisor, dtype=self.dtype,
-                                   name="encoder")(images, train)
+                                   conv_weight_grad=self.conv_weight_grad, name="encoder")(images, train)
         channels = tuple(max(c // self.width_divisor, 1) for c in DECODER_CHANNELS)
-        return DepthDecoder(channels, dtype=self.dtype, name="decoder")(features)
+        return DepthDecoder(channels, dtype=self.dtype, conv_weight_grad=self.conv_weight_grad,
+                            name="decoder")(features)
 
 
 def disparity_to_depth(disparity, min_depth: float = 0.1, max_depth: float = 100.0):

@@ -14,11 +14,13 @@ experiments/configs/cpu_small.py).
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
 import jax.numpy as jnp
 
+from raumvo_jax.nets.conv import conv_general_dilated_for
 from raumvo_jax.nets.resnet import ResNet18Encoder
 
 __all__ = ["PoseNet", "PoseDecoder", "POSE_OUTPUT_SCALE"]
@@ -34,14 +36,17 @@ class PoseDecoder(nn.Module):
     channels: int = 256
     translation_scale: float = POSE_OUTPUT_SCALE
     rotation_scale: float = POSE_OUTPUT_SCALE
+    conv_weight_grad: str = "xla"
 
     @nn.compact
     def __call__(self, feature):
         c = self.channels
-        x = nn.relu(nn.Conv(c, (1, 1), dtype=self.dtype, name="squeeze")(feature))
-        x = nn.relu(nn.Conv(c, (3, 3), padding=((1, 1), (1, 1)), dtype=self.dtype, name="pose_0")(x))
-        x = nn.relu(nn.Conv(c, (3, 3), padding=((1, 1), (1, 1)), dtype=self.dtype, name="pose_1")(x))
-        x = nn.Conv(6, (1, 1), dtype=self.dtype, name="pose_2")(x)
+        conv = functools.partial(nn.Conv, dtype=self.dtype,
+                                 conv_general_dilated=conv_general_dilated_for(self.conv_weight_grad))
+        x = nn.relu(conv(c, (1, 1), name="squeeze")(feature))
+        x = nn.relu(conv(c, (3, 3), padding=((1, 1), (1, 1)), name="pose_0")(x))
+        x = nn.relu(conv(c, (3, 3), padding=((1, 1), (1, 1)), name="pose_1")(x))
+        x = conv(6, (1, 1), name="pose_2")(x)
         x = jnp.mean(x.astype(jnp.float32), axis=(1, 2))
         scale = jnp.asarray([[self.translation_scale] * 3 + [self.rotation_scale] * 3], jnp.float32)  # (1, 6)
         return x * scale
@@ -51,6 +56,7 @@ class PoseNet(nn.Module):
     """(image_a, image_b) each (B, H, W, 3) in [0, 1] -> (B, 6) ``[t, omega]`` of ``T_a_b``.
 
     ``stage_sizes`` / ``width_divisor``: smaller networks for tests (defaults: the paper's).
+    ``conv_weight_grad``: "xla" | "onednn", the code of the kernel gradients (:mod:`raumvo_jax.nets.conv`).
     """
 
     dtype: Any = jnp.float32
@@ -58,6 +64,7 @@ class PoseNet(nn.Module):
     width_divisor: int = 1
     translation_scale: float = POSE_OUTPUT_SCALE
     rotation_scale: float = POSE_OUTPUT_SCALE
+    conv_weight_grad: str = "xla"
 
     @nn.compact
     def __call__(self, image_a, image_b, train: bool = False):
@@ -67,6 +74,7 @@ class PoseNet(nn.Module):
             )
         x = jnp.concatenate([image_a, image_b], axis=-1)
         features = ResNet18Encoder(6, tuple(self.stage_sizes), self.width_divisor, dtype=self.dtype,
-                                   name="encoder")(x, train)
+                                   conv_weight_grad=self.conv_weight_grad, name="encoder")(x, train)
         return PoseDecoder(dtype=self.dtype, channels=256 // self.width_divisor, translation_scale=self.translation_scale,
-                           rotation_scale=self.rotation_scale, name="decoder")(features[-1])
+                           rotation_scale=self.rotation_scale, conv_weight_grad=self.conv_weight_grad,
+                           name="decoder")(features[-1])

@@ -4,6 +4,8 @@ Padding is explicit and symmetric (((1, 1), (1, 1)) for 3x3 convs and the
 max-pool, ((3, 3), (3, 3)) for the 7x7 stem) so that torchvision weights give
 the same features (``'SAME'`` pads (0, 1) on even sizes with stride 2).
 BatchNorm follows torchvision: eps 1e-5, momentum 0.1 (Flax momentum 0.9).
+``conv_weight_grad`` ("xla" | "onednn") picks the code of the convolutions'
+kernel gradients (:mod:`raumvo_jax.nets.conv`); values and parameters are the same.
 
 ``ResNet18Encoder(num_input_channels)(x, train) -> [f0, ..., f4]`` returns
 Monodepth2's five feature maps: after the stem ReLU (64 ch, 1/2), after each
@@ -19,6 +21,8 @@ from typing import Any
 
 import flax.linen as nn
 import jax.numpy as jnp
+
+from raumvo_jax.nets.conv import conv_general_dilated_for
 
 __all__ = ["ResNet18Encoder", "BasicBlock", "ENCODER_CHANNELS", "normalize_input"]
 
@@ -44,11 +48,13 @@ class BasicBlock(nn.Module):
     features: int
     strides: int = 1
     dtype: Any = jnp.float32
+    conv_weight_grad: str = "xla"
 
     @nn.compact
     def __call__(self, x, train: bool):
         conv = lambda f, k, s, p, name: nn.Conv(  # noqa: E731
-            f, (k, k), strides=(s, s), padding=p, use_bias=False, dtype=self.dtype, name=name
+            f, (k, k), strides=(s, s), padding=p, use_bias=False, dtype=self.dtype, name=name,
+            conv_general_dilated=conv_general_dilated_for(self.conv_weight_grad)
         )
         residual = x
         y = conv(self.features, 3, self.strides, ((1, 1), (1, 1)), "conv1")(x)
@@ -76,6 +82,7 @@ class ResNet18Encoder(nn.Module):
     stage_sizes: Sequence[int] = (2, 2, 2, 2)
     width_divisor: int = 1
     dtype: Any = jnp.float32
+    conv_weight_grad: str = "xla"
 
     @nn.compact
     def __call__(self, images, train: bool):
@@ -89,13 +96,13 @@ class ResNet18Encoder(nn.Module):
         x = normalize_input(images).astype(self.dtype)
         widths = [c // self.width_divisor for c in ENCODER_CHANNELS]
         x = nn.Conv(widths[0], (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False, dtype=self.dtype,
-                    name="conv1")(x)
+                    name="conv1", conv_general_dilated=conv_general_dilated_for(self.conv_weight_grad))(x)
         x = nn.relu(_batch_norm(train, "bn1", self.dtype)(x))
         features = [x]
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         for stage, (width, blocks) in enumerate(zip(widths[1:], self.stage_sizes)):
             for block in range(blocks):
                 strides = 2 if stage > 0 and block == 0 else 1
-                x = BasicBlock(width, strides, dtype=self.dtype, name=f"layer{stage + 1}_{block}")(x, train)
+                x = BasicBlock(width, strides, dtype=self.dtype, conv_weight_grad=self.conv_weight_grad, name=f"layer{stage + 1}_{block}")(x, train)
             features.append(x)
         return features

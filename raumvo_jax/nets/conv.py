@@ -1,0 +1,142 @@
+"""Which code computes the convolutions' kernel gradients: XLA's own, or oneDNN's on CPU.
+
+``conv_general_dilated_for(backend)`` returns the ``conv_general_dilated`` that the networks
+hand to ``flax.linen.Conv``:
+
+- ``"xla"``: ``jax.lax.conv_general_dilated`` itself (the default; nothing changes).
+- ``"onednn"``: :func:`conv_general_dilated_onednn`, the same convolution with a
+  ``jax.custom_vjp``: the forward pass and the input gradient stay XLA's; the kernel gradient
+  is oneDNN's ``convolution_backward_weights`` primitive through an XLA FFI custom call on CPU
+  (``jax.lax.platform_dependent``: XLA's own on any other platform, so the same code runs on
+  GPU). Why: XLA CPU's kernel gradients run at 13-47 GFLOP/s on the ResNet18 shapes, 2-5x
+  slower than oneDNN's (docs/notes/issue-7.md, benchmarks/bench_conv_weight_grad.py).
+  Needs the extra ``raumvo-jax[onednn]`` and a C++ compiler (see
+  :mod:`raumvo_jax.nets._onednn`); float32, 2-D NHWC / HWIO / NHWC, no dilation, one feature
+  group, non-negative padding. Reverse mode only (``jax.grad`` / ``jax.vjp``; a custom_vjp has
+  no forward-mode rule), and not differentiable twice.
+
+:func:`conv_weight_grad_onednn` is the custom call alone.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from raumvo_jax.nets._onednn import OneDNNUnavailable, register
+
+__all__ = ["CONV_WEIGHT_GRAD_BACKENDS", "conv_general_dilated_for", "conv_general_dilated_onednn",
+           "conv_weight_grad_onednn", "check_conv_weight_grad", "OneDNNUnavailable"]
+
+CONV_WEIGHT_GRAD_BACKENDS = ("xla", "onednn")
+_NHWC = ("NHWC", "HWIO", "NHWC")
+
+
+def check_conv_weight_grad(backend: str) -> str:
+    """``backend`` if it is usable here; ValueError for an unknown name, OneDNNUnavailable (what is missing).
+
+    ``"onednn"`` builds and registers the custom call now (seconds the first time on a machine,
+    cached after), so that a missing oneDNN or compiler is reported before any work starts.
+    """
+    if backend not in CONV_WEIGHT_GRAD_BACKENDS:
+        raise ValueError(f"conv_weight_grad must be one of {list(CONV_WEIGHT_GRAD_BACKENDS)}, got {backend!r}")
+    if backend == "onednn":
+        register()
+    return backend
+
+
+def conv_general_dilated_for(backend: str):
+    """The ``conv_general_dilated`` for ``flax.linen.Conv(conv_general_dilated=...)`` of ``backend``."""
+    check_conv_weight_grad(backend)
+    return lax.conv_general_dilated if backend == "xla" else conv_general_dilated_onednn
+
+
+def conv_weight_grad_onednn(x, dy, kernel_size, strides, padding):
+    """Kernel gradient of a 2-D convolution by oneDNN (CPU only).
+
+    x (N, H, W, Ci) float32 (the convolution's input), dy (N, Ho, Wo, Co) float32 (the
+    gradient of its output); kernel_size (KH, KW); strides (sh, sw); padding ((top, bottom),
+    (left, right)) of zeros, >= 0. Returns dw (KH, KW, Ci, Co) float32 (HWIO), the gradient of
+    ``sum(dy * conv(x, w))`` with respect to w. Under ``vmap`` the call runs once per element.
+    """
+    target = register()
+    (pt, pb), (pl, pr) = padding
+    result = jax.ShapeDtypeStruct((*kernel_size, x.shape[-1], dy.shape[-1]), jnp.float32)
+    call = jax.ffi.ffi_call(target, result, vmap_method="sequential")
+    return call(x, dy, stride_h=np.int64(strides[0]), stride_w=np.int64(strides[1]), pad_top=np.int64(pt),
+                pad_bottom=np.int64(pb), pad_left=np.int64(pl), pad_right=np.int64(pr))
+
+
+def _check_supported(lhs, rhs, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
+                     batch_group_count, preferred_element_type):
+    name = "conv_general_dilated_onednn"
+    if lhs.ndim != 4 or rhs.ndim != 4:
+        raise ValueError(f"{name}: 2-D convolutions only (rank-4 lhs and rhs), got {lhs.shape} and {rhs.shape}")
+    given = lax.conv_dimension_numbers(lhs.shape, rhs.shape, dimension_numbers)
+    if given != lax.conv_dimension_numbers(lhs.shape, rhs.shape, _NHWC):
+        raise ValueError(f"{name}: dimension_numbers must be {_NHWC} (as flax.linen.Conv's), got {dimension_numbers}")
+    for arg, value in (("lhs_dilation", lhs_dilation), ("rhs_dilation", rhs_dilation)):
+        if value is not None and tuple(value) != (1, 1):
+            raise ValueError(f"{name}: {arg} must be 1, got {value}")
+    if feature_group_count != 1 or batch_group_count != 1:
+        raise ValueError(f"{name}: feature_group_count and batch_group_count must be 1, "
+                         f"got {feature_group_count}, {batch_group_count}")
+    if lhs.dtype != jnp.float32 or rhs.dtype != jnp.float32 or preferred_element_type not in (None, jnp.float32):
+        raise ValueError(f"{name}: float32 only (use conv_weight_grad='xla' for other dtypes), "
+                         f"got lhs {lhs.dtype}, rhs {rhs.dtype}, preferred_element_type {preferred_element_type}")
+
+
+def conv_general_dilated_onednn(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                                dimension_numbers=None, feature_group_count=1, batch_group_count=1, precision=None,
+                                preferred_element_type=None):
+    """``lax.conv_general_dilated`` (same signature) whose kernel gradient is oneDNN's on CPU.
+
+    lhs (N, H, W, Ci) float32, rhs (KH, KW, Ci, Co) float32 -> (N, Ho, Wo, Co) float32; the
+    forward value is XLA's, bit for bit. Unsupported arguments (module docstring) raise
+    ValueError at trace time.
+    """
+    _check_supported(lhs, rhs, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count, batch_group_count,
+                     preferred_element_type)
+    register()  # here, not only in the backward pass: a missing oneDNN is reported at the first trace
+    strides = tuple(int(s) for s in window_strides)
+    if isinstance(padding, str):
+        pads = lax.padtype_to_pads(lhs.shape[1:3], rhs.shape[:2], strides, padding)
+    else:
+        pads = padding
+    pads = tuple((int(lo), int(hi)) for lo, hi in pads)
+    if min(min(p) for p in pads) < 0:
+        raise ValueError(f"conv_general_dilated_onednn: padding must be >= 0, got {pads}")
+    return _conv(lhs, rhs, strides, pads, precision)
+
+
+def _xla_conv(x, w, strides, pads, precision):
+    return lax.conv_general_dilated(x, w, strides, pads, dimension_numbers=_NHWC, precision=precision)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv(x, w, strides, pads, precision):
+    return _xla_conv(x, w, strides, pads, precision)
+
+
+def _conv_fwd(x, w, strides, pads, precision):
+    return _xla_conv(x, w, strides, pads, precision), (x, w)
+
+
+def _conv_bwd(strides, pads, precision, residuals, dy):
+    x, w = residuals
+    dx = jax.vjp(lambda x_: _xla_conv(x_, w, strides, pads, precision), x)[1](dy)[0]
+
+    def xla_dw(x, dy):
+        return jax.vjp(lambda w_: _xla_conv(x, w_, strides, pads, precision), w)[1](dy)[0]
+
+    def onednn_dw(x, dy):
+        return conv_weight_grad_onednn(x, dy, w.shape[:2], strides, pads)
+
+    return dx, lax.platform_dependent(x, dy, cpu=onednn_dw, default=xla_dw)
+
+
+_conv.defvjp(_conv_fwd, _conv_bwd)

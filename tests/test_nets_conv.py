@@ -1,0 +1,215 @@
+"""The oneDNN kernel-gradient convolution (raumvo_jax.nets.conv) against XLA's and a float64 reference."""
+
+import functools
+import importlib.metadata
+import os
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from raumvo_jax.nets import _onednn
+from raumvo_jax.nets.depth import Conv3x3Reflect
+from raumvo_jax.nets.pose import PoseDecoder
+from raumvo_jax.nets.resnet import BasicBlock
+from raumvo_jax.nets.conv import (OneDNNUnavailable, check_conv_weight_grad, conv_general_dilated_for,
+                                  conv_general_dilated_onednn, conv_weight_grad_onednn)
+from raumvo_jax.train.state import conv_weight_grad, host_init, make_models
+
+NHWC = ("NHWC", "HWIO", "NHWC")
+
+
+@pytest.fixture(scope="module")
+def onednn():
+    """Skip (with what is missing) where oneDNN or a compiler is not installed."""
+    try:
+        return _onednn.register()
+    except OneDNNUnavailable as exc:
+        pytest.skip(f"oneDNN custom call unavailable: {exc}")
+
+
+def _weight_grad_reference(x, dy, kernel_size, strides, padding):
+    """dw[kh, kw, ci, co] = sum_{n,i,j} xpad[n, i*sh + kh, j*sw + kw, ci] dy[n, i, j, co], float64."""
+    x = np.pad(np.asarray(x, np.float64), ((0, 0), padding[0], padding[1], (0, 0)))
+    dy = np.asarray(dy, np.float64)
+    _, ho, wo, _ = dy.shape
+    (sh, sw), (kh_size, kw_size) = strides, kernel_size
+    dw = np.zeros((kh_size, kw_size, x.shape[-1], dy.shape[-1]))
+    for kh in range(kh_size):
+        for kw in range(kw_size):
+            patch = x[:, kh:kh + sh * (ho - 1) + 1:sh, kw:kw + sw * (wo - 1) + 1:sw, :]
+            dw[kh, kw] = np.einsum("nijc,nijf->cf", patch, dy)
+    return dw
+
+
+CASES = [  # (batch, H, W, Ci, Co), kernel, strides, padding
+    ((2, 9, 11, 3, 5), (1, 1), (1, 1), ((0, 0), (0, 0))),
+    ((3, 10, 12, 4, 6), (1, 1), (2, 2), ((0, 0), (0, 0))),          # ResNet's 1x1 stride-2 shortcut
+    ((2, 9, 11, 16, 8), (3, 3), (1, 1), ((1, 1), (1, 1))),
+    ((2, 10, 13, 5, 7), (3, 3), (2, 2), ((1, 1), (1, 1))),
+    ((2, 9, 12, 3, 4), (3, 3), (2, 1), ((0, 2), (1, 0))),           # asymmetric padding and strides
+    ((2, 20, 22, 6, 8), (7, 7), (2, 2), ((3, 3), (3, 3))),          # the stem
+    ((3, 8, 9, 32, 1), (3, 3), (1, 1), ((0, 0), (0, 0))),           # the decoder's last layer (VALID)
+]
+
+
+@pytest.mark.parametrize("shape, kernel, strides, padding", CASES)
+def test_weight_grad_matches_float64_reference_and_xla(onednn, shape, kernel, strides, padding):
+    n, h, w, ci, co = shape
+    rng = np.random.default_rng(sum(shape))
+    x = jnp.asarray(rng.standard_normal((n, h, w, ci)), jnp.float32)
+    k = jnp.asarray(rng.standard_normal((*kernel, ci, co)), jnp.float32)
+    conv = lambda c: (lambda x, k: c(x, k, strides, padding, dimension_numbers=NHWC))  # noqa: E731
+    y, xla_vjp = jax.vjp(conv(lax.conv_general_dilated), x, k)
+    dy = jnp.asarray(rng.standard_normal(y.shape), jnp.float32)
+    reference = _weight_grad_reference(x, dy, kernel, strides, padding)
+    scale = np.abs(reference).max()
+
+    direct = jax.jit(lambda x, dy: conv_weight_grad_onednn(x, dy, kernel, strides, padding))(x, dy)
+    assert direct.dtype == jnp.float32 and direct.shape == (*kernel, ci, co)
+    np.testing.assert_allclose(np.asarray(direct), reference, rtol=1e-5, atol=1e-6 * scale)
+
+    y_onednn, onednn_vjp = jax.vjp(conv(conv_general_dilated_onednn), x, k)
+    dx, dk = jax.jit(onednn_vjp)(dy)
+    xla_dx, xla_dk = xla_vjp(dy)
+    np.testing.assert_array_equal(np.asarray(y_onednn), np.asarray(y))  # the forward pass is XLA's
+    np.testing.assert_allclose(np.asarray(dx), np.asarray(xla_dx), rtol=1e-6, atol=1e-6 * np.abs(xla_dx).max())
+    np.testing.assert_allclose(np.asarray(dk), reference, rtol=1e-5, atol=1e-6 * scale)
+    np.testing.assert_allclose(np.asarray(xla_dk), reference, rtol=1e-5, atol=1e-6 * scale)
+
+
+def test_string_padding_and_vmap(onednn):
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal((3, 2, 9, 10, 4)), jnp.float32)  # a vmapped axis of 3
+    k = jnp.asarray(rng.standard_normal((3, 3, 4, 5)), jnp.float32)
+
+    def loss(c, padding):
+        return lambda k, x: jnp.sum(jnp.sin(c(x, k, (2, 2), padding, dimension_numbers=NHWC)))
+
+    for padding in ("SAME", "VALID"):
+        ours = jax.jit(jax.vmap(jax.grad(loss(conv_general_dilated_onednn, padding)), in_axes=(None, 0)))(k, x)
+        xla = jax.vmap(jax.grad(loss(lax.conv_general_dilated, padding)), in_axes=(None, 0))(k, x)
+        np.testing.assert_allclose(np.asarray(ours), np.asarray(xla), rtol=1e-5, atol=1e-5 * np.abs(xla).max())
+
+
+def test_unsupported_arguments_raise(onednn):
+    x, k = jnp.zeros((1, 8, 8, 2), jnp.float32), jnp.zeros((3, 3, 2, 4), jnp.float32)
+    with pytest.raises(ValueError, match="rhs_dilation"):
+        conv_general_dilated_onednn(x, k, (1, 1), "SAME", rhs_dilation=(2, 2), dimension_numbers=NHWC)
+    with pytest.raises(ValueError, match="float32 only"):
+        conv_general_dilated_onednn(x.astype(jnp.bfloat16), k.astype(jnp.bfloat16), (1, 1), "SAME",
+                                    dimension_numbers=NHWC)
+    with pytest.raises(ValueError, match="dimension_numbers"):
+        conv_general_dilated_onednn(jnp.zeros((1, 2, 8, 8), jnp.float32), jnp.zeros((4, 2, 3, 3), jnp.float32),
+                                    (1, 1), "SAME", dimension_numbers=("NCHW", "OIHW", "NCHW"))
+    with pytest.raises(ValueError, match=">= 0"):
+        conv_general_dilated_onednn(x, k, (1, 1), ((-1, 0), (0, 0)), dimension_numbers=NHWC)
+
+
+def test_networks_send_every_kernel_gradient_through_the_custom_call(onednn):
+    """DepthNet and PoseNet thread the setting to each of their convolutions (lowered, not compiled)."""
+    images = jax.ShapeDtypeStruct((2, 32, 64, 3), jnp.float32)
+    small = {"encoder_blocks": [1, 1, 1, 1], "width_divisor": 16}
+    (depth_xla, pose_xla), (depth_net, pose_net) = make_models(small), make_models({**small, "conv_weight_grad": "onednn"})
+    for xla_net, net, inputs in ((depth_xla, depth_net, (images,)), (pose_xla, pose_net, (images, images))):
+        variables = jax.eval_shape(lambda *x: xla_net.init(jax.random.key(0), *x), *inputs)
+
+        def loss(net, params, batch_stats, *x):
+            out, _ = net.apply({"params": params, "batch_stats": batch_stats}, *x, train=True, mutable=["batch_stats"])
+            return jnp.sum(out)
+
+        num_kernels = sum("kernel" in jax.tree_util.keystr(p) for p, _ in
+                          jax.tree_util.tree_leaves_with_path(variables["params"]))
+        args = (variables["params"], variables["batch_stats"], *inputs)
+        ours = jax.jit(jax.grad(functools.partial(loss, net))).lower(*args).as_text()
+        xla = jax.jit(jax.grad(functools.partial(loss, xla_net))).lower(*args).as_text()
+        # DepthNet: stem, 4 blocks of 2, 3 shortcuts, 11 decoder convs; PoseNet: 12 + 4.
+        assert ours.count(f"@{onednn}") == num_kernels == (23 if net is depth_net else 16)
+        assert onednn not in xla
+
+
+class _TinyNet(nn.Module):
+    """One of each convolution the networks use: stem-like 7x7/2, a stride-2 BasicBlock, the decoders'."""
+
+    conv_weight_grad: str
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.relu(nn.Conv(8, (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False,
+                            conv_general_dilated=conv_general_dilated_for(self.conv_weight_grad))(x))
+        x = BasicBlock(16, 2, conv_weight_grad=self.conv_weight_grad)(x, train=True)
+        x = nn.elu(Conv3x3Reflect(4, conv_weight_grad=self.conv_weight_grad)(x))
+        return PoseDecoder(channels=8, conv_weight_grad=self.conv_weight_grad)(x)
+
+
+def test_tiny_network_gradient_equal_with_both_backends(onednn):
+    images = jax.random.uniform(jax.random.key(0), (3, 16, 24, 6), jnp.float32)
+    abstract = jax.eval_shape(lambda x: _TinyNet("xla").init(jax.random.key(1), x), images)
+    variables = host_init(abstract, np.array([0, 1], np.uint32), 0)  # numpy draws: no threefry to compile
+
+    def loss(backend):
+        def f(params):
+            pose, _ = _TinyNet(backend).apply({**variables, "params": params}, images, mutable=["batch_stats"])
+            return jnp.sum(jnp.sin(100.0 * pose))
+        return jax.jit(jax.value_and_grad(f))
+
+    (value, grads), (xla_value, xla_grads) = loss("onednn")(variables["params"]), loss("xla")(variables["params"])
+    assert float(value) == float(xla_value)  # the forward pass is XLA's
+    leaves = jax.tree_util.tree_leaves_with_path(grads)
+    assert len(leaves) == len(jax.tree_util.tree_leaves(xla_grads)) > 10
+    for (path, g), x in zip(leaves, jax.tree_util.tree_leaves(xla_grads)):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(x), rtol=2e-5, atol=2e-5 * float(np.abs(x).max()),
+                                   err_msg=jax.tree_util.keystr(path))
+
+
+def test_other_platforms_use_xla(onednn):
+    """Lowered for a GPU, the kernel gradient is XLA's convolution, no custom call (no GPU needed)."""
+    x, k = jnp.ones((1, 8, 8, 2), jnp.float32), jnp.ones((3, 3, 2, 4), jnp.float32)
+    grad = jax.jit(jax.grad(lambda k: jnp.sum(conv_general_dilated_onednn(x, k, (1, 1), "SAME",
+                                                                            dimension_numbers=NHWC))))
+    text = jax.export.export(grad, platforms=["cuda"])(k).mlir_module()
+    assert onednn not in text and "stablehlo.convolution" in text
+    assert onednn in grad.lower(k).as_text()  # and on this CPU, the custom call
+
+
+def test_backend_names_and_missing_onednn(monkeypatch):
+    assert conv_general_dilated_for("xla") is lax.conv_general_dilated
+    assert conv_weight_grad({}) == "xla"  # the default: nothing changes without the extra
+    with pytest.raises(ValueError, match=r"conv_weight_grad must be one of \['xla', 'onednn'\], got 'cudnn'"):
+        check_conv_weight_grad("cudnn")
+    with pytest.raises(ValueError, match="config model.conv_weight_grad='onednn' needs model.dtype 'float32'"):
+        conv_weight_grad({"conv_weight_grad": "onednn", "dtype": "bfloat16"})
+
+    real = importlib.metadata.distribution
+
+    def no_onednn(name):
+        if name.startswith("onednn"):
+            raise importlib.metadata.PackageNotFoundError(name)
+        return real(name)
+
+    monkeypatch.setattr(_onednn, "_registered", None)
+    monkeypatch.setattr(importlib.metadata, "distribution", no_onednn)
+    with pytest.raises(ValueError, match=r"config model.conv_weight_grad='onednn': oneDNN is not installed .*"
+                                         r"pip install 'raumvo-jax\[onednn\]'"):
+        make_models({"conv_weight_grad": "onednn"})
+    with pytest.raises(OneDNNUnavailable, match="oneDNN is not installed"):
+        conv_general_dilated_for("onednn")
+
+
+def test_missing_compiler_and_cached_build(onednn, monkeypatch, tmp_path):
+    monkeypatch.setattr(_onednn.shutil, "which", lambda name: None)
+    monkeypatch.setenv("CXX", "")
+    with pytest.raises(OneDNNUnavailable, match="no C.. compiler found"):
+        _onednn._build_plan()
+    monkeypatch.undo()
+    # The build's name follows its content: another source is another library, never a stale one.
+    monkeypatch.setenv("RAUMVO_JAX_CACHE_DIR", os.fspath(tmp_path))
+    target, _ = _onednn._build_plan()
+    assert target.parent == tmp_path / "onednn" and target.name.startswith("conv_weight_grad-")
+    changed = tmp_path / "conv_weight_grad.cc"
+    changed.write_text(_onednn._SOURCE.read_text() + "\n// changed\n")
+    monkeypatch.setattr(_onednn, "_SOURCE", changed)
+    assert _onednn._build_plan()[0] != target
