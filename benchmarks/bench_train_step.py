@@ -10,6 +10,9 @@ Variants (``--variants``, comma separated), ``BASE[+XLA_FLAGS][@OVERRIDES]``:
   f32          float32 compute, phase 1 (Monodepth2's step: depth on frame t, photometric +
                smoothness; auto-mask on as in Monodepth2 unless ``--no-automask``)
   bf16         model.dtype=bfloat16: bfloat16 convolutions, float32 parameters and losses
+  onednn       float32 with model.conv_backend=onednn: forward convolutions and kernel
+               gradients by oneDNN (raumvo_jax.nets.conv; needs the extra raumvo-jax[onednn]);
+               its threads follow OMP_NUM_THREADS (set it to 1 beside --threads 1)
   phase2       float32, phase 2: depth on all 3 frames, consistency, rotation loss with F2F
   f32+FLAGS    float32 with XLA_FLAGS=FLAGS, e.g. 'f32+--xla_cpu_use_onednn=true'
   f32@k=v;k=v  float32 with config overrides, e.g. 'f32@model.dtype=bfloat16'
@@ -81,6 +84,9 @@ step = make_train_step(config, phase)
 w, c = time.perf_counter(), time.process_time()
 state, m = step(state, batch); jax.block_until_ready(m)
 result = {{"compile_s": time.perf_counter() - w, "compile_cpu_s": time.process_time() - c}}
+# The first update from the fixed initial state and batch: equal (to float32 rounding) across
+# variants that change only how the same numbers are computed (e.g. xla vs onednn convolutions).
+result["first_step"] = {{k: float(v) for k, v in m.items()}}
 box = [state]
 def one_step():
     box[0], metrics = step(box[0], batch)
@@ -163,9 +169,11 @@ def _parse_variant(name: str):
     phase = 1
     if base == "bf16":
         overrides.append("model.dtype=bfloat16")
+    elif base == "onednn":
+        overrides.append("model.conv_backend=onednn")
     elif base == "phase2":
         phase = 2
-    elif base not in ("f32", "md2"):
+    elif base not in ("f32", "onednn", "md2"):
         raise SystemExit(f"unknown variant {name!r}")
     overrides += [kv for kv in extra.split(";") if kv]
     return base, flags, overrides, phase
@@ -230,6 +238,8 @@ def main() -> int:
             res["cpu"].append(statistics.median(out["cpu"]))
             res["compile_s"].append(out["compile_s"])
             res["loss"] = out["loss"]
+            if "first_step" in out:
+                res["first_step"] = out["first_step"]
             if "breakdown" in out:
                 res["breakdown"] = {k: {"wall": statistics.median(p["wall"]), "cpu": statistics.median(p["cpu"])}
                                     for k, p in out["breakdown"].items()}
@@ -252,13 +262,18 @@ def main() -> int:
         summary[v] = {"cpu_s_per_step": cpu, "wall_s_per_step": wall, "images_per_s_cpu": args.batch / cpu,
                       "images_per_s_wall": args.batch / wall, "rounds_cpu": results[v]["cpu"],
                       "rounds_wall": results[v]["wall"], "compile_s": statistics.median(results[v]["compile_s"]),
-                      "loss": results[v]["loss"], **({"breakdown": results[v]["breakdown"]}
+                      "loss": results[v]["loss"], "first_step": results[v].get("first_step"),
+                      **({"breakdown": results[v]["breakdown"]}
                                                      if "breakdown" in results[v] else {})}
         print(f"{v:<60} {cpu:>7.2f} {wall:>7.2f} {args.batch / cpu:>9.2f} {summary[v]['compile_s']:>9.0f}")
     if "md2" in summary:
         ref = summary["md2"]["cpu_s_per_step"]
         print("speed relative to Monodepth2 (cpu time): " + ", ".join(
             f"{v} {ref / s['cpu_s_per_step']:.2f}x" for v, s in summary.items() if v != "md2"))
+    for v, res in summary.items():
+        if res.get("first_step"):
+            print(f"first update of {v}: loss {res['first_step']['loss']:.10g}, "
+                  f"grad_norm {res['first_step']['grad_norm']:.10g}; after the timed steps: loss {res['loss']:.10g}")
     print(f"(threads {args.threads or 'default'}; load average now {load[0]:.1f} on {os.cpu_count()} cores, "
           f"affinity {sorted(os.sched_getaffinity(0))})")
     print(json.dumps({"benchmark": "train_step_640x192_b4", "batch": args.batch, "threads": args.threads,

@@ -10,7 +10,7 @@ import pytest
 
 from raumvo_jax.nets import DepthNet, PoseNet, ResNet18Encoder, disparity_to_depth
 from raumvo_jax.nets.convert import WeightFileError, encoder_variables, load_torchvision_resnet18
-from raumvo_jax.nets.resnet import normalize_input
+from raumvo_jax.nets.resnet import max_pool_3x3_stride2, normalize_input
 
 
 def _count(tree):
@@ -87,6 +87,24 @@ def test_shapes_and_ranges_of_small_networks():
     old = dv["batch_stats"]["encoder"]["bn1"]["mean"]
     new = updates["batch_stats"]["encoder"]["bn1"]["mean"]
     assert not np.allclose(np.asarray(old), np.asarray(new))
+
+
+@pytest.mark.parametrize("shape", [(2, 8, 12, 3), (1, 9, 7, 2)])
+def test_max_pool_matches_flax_reduce_window(shape):
+    import flax.linen as nn
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal(shape), jnp.float32)  # continuous: no tied maxima
+    flax_pool = lambda x: nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))  # noqa: E731
+    y, vjp = jax.vjp(max_pool_3x3_stride2, x)
+    y_flax, vjp_flax = jax.vjp(flax_pool, x)
+    assert y.shape == (shape[0], (shape[1] + 1) // 2, (shape[2] + 1) // 2, shape[3])
+    np.testing.assert_array_equal(np.asarray(y), np.asarray(y_flax))
+    g = jnp.asarray(rng.standard_normal(y.shape), jnp.float32)
+    np.testing.assert_array_equal(np.asarray(vjp(g)[0]), np.asarray(vjp_flax(g)[0]))
+    # Ties (a constant image): each window's gradient is split among its maxima, the total kept.
+    (dx,) = jax.vjp(max_pool_3x3_stride2, jnp.zeros(shape, jnp.float32))[1](jnp.ones(y.shape, jnp.float32))
+    np.testing.assert_allclose(float(jnp.sum(dx)), float(np.prod(y.shape)), rtol=1e-6)
 
 
 def test_bad_inputs_name_the_argument():

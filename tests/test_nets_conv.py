@@ -1,4 +1,4 @@
-"""The oneDNN kernel-gradient convolution (raumvo_jax.nets.conv) against XLA's and a float64 reference."""
+"""The oneDNN convolution (raumvo_jax.nets.conv): forward and kernel gradient against XLA's and float64 references."""
 
 import functools
 import importlib.metadata
@@ -15,9 +15,9 @@ from raumvo_jax.nets import _onednn
 from raumvo_jax.nets.depth import Conv3x3Reflect
 from raumvo_jax.nets.pose import PoseDecoder
 from raumvo_jax.nets.resnet import BasicBlock
-from raumvo_jax.nets.conv import (OneDNNUnavailable, check_conv_weight_grad, conv_general_dilated_for,
+from raumvo_jax.nets.conv import (OneDNNUnavailable, check_conv_backend, conv_forward_onednn, conv_general_dilated_for,
                                   conv_general_dilated_onednn, conv_weight_grad_onednn)
-from raumvo_jax.train.state import conv_weight_grad, host_init, make_models
+from raumvo_jax.train.state import conv_backend, host_init, make_models
 
 NHWC = ("NHWC", "HWIO", "NHWC")
 
@@ -26,9 +26,23 @@ NHWC = ("NHWC", "HWIO", "NHWC")
 def onednn():
     """Skip (with what is missing) where oneDNN or a compiler is not installed."""
     try:
-        return _onednn.register()
+        _onednn.register()
     except OneDNNUnavailable as exc:
-        pytest.skip(f"oneDNN custom call unavailable: {exc}")
+        pytest.skip(f"oneDNN custom calls unavailable: {exc}")
+    return (_onednn.FORWARD_TARGET, _onednn.WEIGHT_GRAD_TARGET)
+
+
+def _forward_reference(x, k, strides, padding):
+    """y[n, i, j, co] = sum_{kh,kw,ci} xpad[n, i*sh + kh, j*sw + kw, ci] k[kh, kw, ci, co], float64."""
+    x = np.pad(np.asarray(x, np.float64), ((0, 0), padding[0], padding[1], (0, 0)))
+    k = np.asarray(k, np.float64)
+    (sh, sw), (kh_size, kw_size) = strides, k.shape[:2]
+    ho, wo = (x.shape[1] - kh_size) // sh + 1, (x.shape[2] - kw_size) // sw + 1
+    y = np.zeros((x.shape[0], ho, wo, k.shape[-1]))
+    for kh in range(kh_size):
+        for kw in range(kw_size):
+            y += np.einsum("nijc,cf->nijf", x[:, kh:kh + sh * (ho - 1) + 1:sh, kw:kw + sw * (wo - 1) + 1:sw, :], k[kh, kw])
+    return y
 
 
 def _weight_grad_reference(x, dy, kernel_size, strides, padding):
@@ -57,7 +71,7 @@ CASES = [  # (batch, H, W, Ci, Co), kernel, strides, padding
 
 
 @pytest.mark.parametrize("shape, kernel, strides, padding", CASES)
-def test_weight_grad_matches_float64_reference_and_xla(onednn, shape, kernel, strides, padding):
+def test_forward_and_weight_grad_match_float64_references_and_xla(onednn, shape, kernel, strides, padding):
     n, h, w, ci, co = shape
     rng = np.random.default_rng(sum(shape))
     x = jnp.asarray(rng.standard_normal((n, h, w, ci)), jnp.float32)
@@ -67,6 +81,12 @@ def test_weight_grad_matches_float64_reference_and_xla(onednn, shape, kernel, st
     dy = jnp.asarray(rng.standard_normal(y.shape), jnp.float32)
     reference = _weight_grad_reference(x, dy, kernel, strides, padding)
     scale = np.abs(reference).max()
+    y_reference = _forward_reference(x, k, strides, padding)
+    np.testing.assert_allclose(np.asarray(y), y_reference, rtol=1e-5, atol=1e-6 * np.abs(y_reference).max())
+
+    y_direct = jax.jit(lambda x, k: conv_forward_onednn(x, k, strides, padding))(x, k)
+    assert y_direct.dtype == jnp.float32 and y_direct.shape == y.shape
+    np.testing.assert_allclose(np.asarray(y_direct), y_reference, rtol=1e-5, atol=1e-6 * np.abs(y_reference).max())
 
     direct = jax.jit(lambda x, dy: conv_weight_grad_onednn(x, dy, kernel, strides, padding))(x, dy)
     assert direct.dtype == jnp.float32 and direct.shape == (*kernel, ci, co)
@@ -75,7 +95,7 @@ def test_weight_grad_matches_float64_reference_and_xla(onednn, shape, kernel, st
     y_onednn, onednn_vjp = jax.vjp(conv(conv_general_dilated_onednn), x, k)
     dx, dk = jax.jit(onednn_vjp)(dy)
     xla_dx, xla_dk = xla_vjp(dy)
-    np.testing.assert_array_equal(np.asarray(y_onednn), np.asarray(y))  # the forward pass is XLA's
+    np.testing.assert_array_equal(np.asarray(y_onednn), np.asarray(y_direct))
     np.testing.assert_allclose(np.asarray(dx), np.asarray(xla_dx), rtol=1e-6, atol=1e-6 * np.abs(xla_dx).max())
     np.testing.assert_allclose(np.asarray(dk), reference, rtol=1e-5, atol=1e-6 * scale)
     np.testing.assert_allclose(np.asarray(xla_dk), reference, rtol=1e-5, atol=1e-6 * scale)
@@ -109,11 +129,25 @@ def test_unsupported_arguments_raise(onednn):
         conv_general_dilated_onednn(x, k, (1, 1), ((-1, 0), (0, 0)), dimension_numbers=NHWC)
 
 
-def test_networks_send_every_kernel_gradient_through_the_custom_call(onednn):
+def _ffi_targets(jaxpr, counts=None):
+    """{custom call target: number of calls} in a jaxpr and every jaxpr nested in it."""
+    counts = {} if counts is None else counts
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "ffi_call":
+            counts[eqn.params["target_name"]] = counts.get(eqn.params["target_name"], 0) + 1
+        for value in eqn.params.values():
+            for item in value if isinstance(value, (list, tuple)) else (value,):
+                inner = getattr(item, "jaxpr", item)
+                if hasattr(inner, "eqns"):
+                    _ffi_targets(inner, counts)
+    return counts
+
+
+def test_networks_send_every_convolution_through_the_custom_calls(onednn):
     """DepthNet and PoseNet thread the setting to each of their convolutions (lowered, not compiled)."""
     images = jax.ShapeDtypeStruct((2, 32, 64, 3), jnp.float32)
     small = {"encoder_blocks": [1, 1, 1, 1], "width_divisor": 16}
-    (depth_xla, pose_xla), (depth_net, pose_net) = make_models(small), make_models({**small, "conv_weight_grad": "onednn"})
+    (depth_xla, pose_xla), (depth_net, pose_net) = make_models(small), make_models({**small, "conv_backend": "onednn"})
     for xla_net, net, inputs in ((depth_xla, depth_net, (images,)), (pose_xla, pose_net, (images, images))):
         variables = jax.eval_shape(lambda *x: xla_net.init(jax.random.key(0), *x), *inputs)
 
@@ -124,25 +158,26 @@ def test_networks_send_every_kernel_gradient_through_the_custom_call(onednn):
         num_kernels = sum("kernel" in jax.tree_util.keystr(p) for p, _ in
                           jax.tree_util.tree_leaves_with_path(variables["params"]))
         args = (variables["params"], variables["batch_stats"], *inputs)
-        ours = jax.jit(jax.grad(functools.partial(loss, net))).lower(*args).as_text()
-        xla = jax.jit(jax.grad(functools.partial(loss, xla_net))).lower(*args).as_text()
+        ours = _ffi_targets(jax.make_jaxpr(jax.grad(functools.partial(loss, net)))(*args).jaxpr)
+        xla = _ffi_targets(jax.make_jaxpr(jax.grad(functools.partial(loss, xla_net)))(*args).jaxpr)
         # DepthNet: stem, 4 blocks of 2, 3 shortcuts, 11 decoder convs; PoseNet: 12 + 4.
-        assert ours.count(f"@{onednn}") == num_kernels == (23 if net is depth_net else 16)
-        assert onednn not in xla
+        assert num_kernels == (23 if net is depth_net else 16)
+        assert ours == {target: num_kernels for target in onednn}  # a forward and a kernel gradient each
+        assert xla == {}
 
 
 class _TinyNet(nn.Module):
     """One of each convolution the networks use: stem-like 7x7/2, a stride-2 BasicBlock, the decoders'."""
 
-    conv_weight_grad: str
+    conv_backend: str
 
     @nn.compact
     def __call__(self, x):
         x = nn.relu(nn.Conv(8, (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False,
-                            conv_general_dilated=conv_general_dilated_for(self.conv_weight_grad))(x))
-        x = BasicBlock(16, 2, conv_weight_grad=self.conv_weight_grad)(x, train=True)
-        x = nn.elu(Conv3x3Reflect(4, conv_weight_grad=self.conv_weight_grad)(x))
-        return PoseDecoder(channels=8, conv_weight_grad=self.conv_weight_grad)(x)
+                            conv_general_dilated=conv_general_dilated_for(self.conv_backend))(x))
+        x = BasicBlock(16, 2, conv_backend=self.conv_backend)(x, train=True)
+        x = nn.elu(Conv3x3Reflect(4, conv_backend=self.conv_backend)(x))
+        return PoseDecoder(channels=8, conv_backend=self.conv_backend)(x)
 
 
 def test_tiny_network_gradient_equal_with_both_backends(onednn):
@@ -157,7 +192,7 @@ def test_tiny_network_gradient_equal_with_both_backends(onednn):
         return jax.jit(jax.value_and_grad(f))
 
     (value, grads), (xla_value, xla_grads) = loss("onednn")(variables["params"]), loss("xla")(variables["params"])
-    assert float(value) == float(xla_value)  # the forward pass is XLA's
+    np.testing.assert_allclose(float(value), float(xla_value), rtol=1e-6)
     leaves = jax.tree_util.tree_leaves_with_path(grads)
     assert len(leaves) == len(jax.tree_util.tree_leaves(xla_grads)) > 10
     for (path, g), x in zip(leaves, jax.tree_util.tree_leaves(xla_grads)):
@@ -166,22 +201,23 @@ def test_tiny_network_gradient_equal_with_both_backends(onednn):
 
 
 def test_other_platforms_use_xla(onednn):
-    """Lowered for a GPU, the kernel gradient is XLA's convolution, no custom call (no GPU needed)."""
+    """Lowered for a GPU, the convolution and its gradients are XLA's, no custom call (no GPU needed)."""
     x, k = jnp.ones((1, 8, 8, 2), jnp.float32), jnp.ones((3, 3, 2, 4), jnp.float32)
-    grad = jax.jit(jax.grad(lambda k: jnp.sum(conv_general_dilated_onednn(x, k, (1, 1), "SAME",
-                                                                            dimension_numbers=NHWC))))
+    grad = jax.jit(jax.grad(lambda k: jnp.sum(jnp.sin(conv_general_dilated_onednn(x, k, (1, 1), "SAME",
+                                                                                    dimension_numbers=NHWC)))))
     text = jax.export.export(grad, platforms=["cuda"])(k).mlir_module()
-    assert onednn not in text and "stablehlo.convolution" in text
-    assert onednn in grad.lower(k).as_text()  # and on this CPU, the custom call
+    assert "stablehlo.convolution" in text
+    for target in onednn:
+        assert target not in text and target in grad.lower(k).as_text()  # on this CPU, the custom calls
 
 
 def test_backend_names_and_missing_onednn(monkeypatch):
     assert conv_general_dilated_for("xla") is lax.conv_general_dilated
-    assert conv_weight_grad({}) == "xla"  # the default: nothing changes without the extra
-    with pytest.raises(ValueError, match=r"conv_weight_grad must be one of \['xla', 'onednn'\], got 'cudnn'"):
-        check_conv_weight_grad("cudnn")
-    with pytest.raises(ValueError, match="config model.conv_weight_grad='onednn' needs model.dtype 'float32'"):
-        conv_weight_grad({"conv_weight_grad": "onednn", "dtype": "bfloat16"})
+    assert conv_backend({}) == "xla"  # the default: nothing changes without the extra
+    with pytest.raises(ValueError, match=r"conv_backend must be one of \['xla', 'onednn'\], got 'cudnn'"):
+        check_conv_backend("cudnn")
+    with pytest.raises(ValueError, match="config model.conv_backend='onednn' needs model.dtype 'float32'"):
+        conv_backend({"conv_backend": "onednn", "dtype": "bfloat16"})
 
     real = importlib.metadata.distribution
 
@@ -190,11 +226,11 @@ def test_backend_names_and_missing_onednn(monkeypatch):
             raise importlib.metadata.PackageNotFoundError(name)
         return real(name)
 
-    monkeypatch.setattr(_onednn, "_registered", None)
+    monkeypatch.setattr(_onednn, "_registered", False)
     monkeypatch.setattr(importlib.metadata, "distribution", no_onednn)
-    with pytest.raises(ValueError, match=r"config model.conv_weight_grad='onednn': oneDNN is not installed .*"
+    with pytest.raises(ValueError, match=r"config model.conv_backend='onednn': oneDNN is not installed .*"
                                          r"pip install 'raumvo-jax\[onednn\]'"):
-        make_models({"conv_weight_grad": "onednn"})
+        make_models({"conv_backend": "onednn"})
     with pytest.raises(OneDNNUnavailable, match="oneDNN is not installed"):
         conv_general_dilated_for("onednn")
 
@@ -208,8 +244,8 @@ def test_missing_compiler_and_cached_build(onednn, monkeypatch, tmp_path):
     # The build's name follows its content: another source is another library, never a stale one.
     monkeypatch.setenv("RAUMVO_JAX_CACHE_DIR", os.fspath(tmp_path))
     target, _ = _onednn._build_plan()
-    assert target.parent == tmp_path / "onednn" and target.name.startswith("conv_weight_grad-")
-    changed = tmp_path / "conv_weight_grad.cc"
+    assert target.parent == tmp_path / "onednn" and target.name.startswith("conv_onednn-")
+    changed = tmp_path / "conv_backend.cc"
     changed.write_text(_onednn._SOURCE.read_text() + "\n// changed\n")
     monkeypatch.setattr(_onednn, "_SOURCE", changed)
     assert _onednn._build_plan()[0] != target

@@ -20,7 +20,7 @@ def get_config() -> dict:
             "min_depth": 0.1,
             "max_depth": 100.0,
             "dtype": "float32",                # computation dtype ("bfloat16": f32 params, bf16 convs)
-            "conv_weight_grad": "xla",         # "onednn": kernel gradients by oneDNN on CPU (extra raumvo-jax[onednn])
+            "conv_backend": "xla",             # "onednn": convolutions by oneDNN on CPU (extra raumvo-jax[onednn])
             "pretrained": None,                # torchvision resnet18 .pth for both encoders
             "encoder_blocks": [2, 2, 2, 2],    # ResNet18; smaller only for tests
             "width_divisor": 1,                # channels // divisor; > 1 only for tests

@@ -1,21 +1,23 @@
-"""Which code computes the convolutions' kernel gradients: XLA's own, or oneDNN's on CPU.
+"""Which library runs the networks' convolutions: XLA, or oneDNN on CPU.
 
 ``conv_general_dilated_for(backend)`` returns the ``conv_general_dilated`` that the networks
 hand to ``flax.linen.Conv``:
 
 - ``"xla"``: ``jax.lax.conv_general_dilated`` itself (the default; nothing changes).
 - ``"onednn"``: :func:`conv_general_dilated_onednn`, the same convolution with a
-  ``jax.custom_vjp``: the forward pass and the input gradient stay XLA's; the kernel gradient
-  is oneDNN's ``convolution_backward_weights`` primitive through an XLA FFI custom call on CPU
-  (``jax.lax.platform_dependent``: XLA's own on any other platform, so the same code runs on
-  GPU). Why: XLA CPU's kernel gradients run at 13-47 GFLOP/s on the ResNet18 shapes, 2-5x
-  slower than oneDNN's (docs/notes/issue-7.md, benchmarks/bench_conv_weight_grad.py).
-  Needs the extra ``raumvo-jax[onednn]`` and a C++ compiler (see
-  :mod:`raumvo_jax.nets._onednn`); float32, 2-D NHWC / HWIO / NHWC, no dilation, one feature
-  group, non-negative padding. Reverse mode only (``jax.grad`` / ``jax.vjp``; a custom_vjp has
-  no forward-mode rule), and not differentiable twice.
+  ``jax.custom_vjp``: on CPU the forward pass and the kernel gradient are oneDNN's
+  convolution primitives through XLA FFI custom calls, the input gradient stays XLA's; on any
+  other platform all three are XLA's (``jax.lax.platform_dependent``), so the same code runs
+  on GPU. Why: on the ResNet18 shapes XLA CPU's kernel gradients run at 13-47 GFLOP/s and
+  its forward convolutions of the depth decoder at 12-54, 1.3-5x and 3-4x slower than
+  oneDNN's (docs/notes/issue-7.md, benchmarks/bench_conv_onednn.py); its input gradients are
+  as fast as oneDNN's. Needs the extra ``raumvo-jax[onednn]`` and a C++ compiler (see
+  :mod:`raumvo_jax.nets._onednn`); float32, 2-D NHWC / HWIO / NHWC, no dilation, one
+  feature group, non-negative padding. Reverse mode only (``jax.grad`` / ``jax.vjp``; a
+  custom_vjp has no forward-mode rule), not differentiable twice. The values equal XLA's to
+  float32 rounding (another summation order), not bit for bit.
 
-:func:`conv_weight_grad_onednn` is the custom call alone.
+:func:`conv_forward_onednn` and :func:`conv_weight_grad_onednn` are the custom calls alone.
 """
 
 from __future__ import annotations
@@ -27,23 +29,23 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from raumvo_jax.nets._onednn import OneDNNUnavailable, register
+from raumvo_jax.nets._onednn import FORWARD_TARGET, WEIGHT_GRAD_TARGET, OneDNNUnavailable, register
 
-__all__ = ["CONV_WEIGHT_GRAD_BACKENDS", "conv_general_dilated_for", "conv_general_dilated_onednn",
-           "conv_weight_grad_onednn", "check_conv_weight_grad", "OneDNNUnavailable"]
+__all__ = ["CONV_BACKENDS", "conv_general_dilated_for", "conv_general_dilated_onednn", "conv_forward_onednn",
+           "conv_weight_grad_onednn", "check_conv_backend", "OneDNNUnavailable"]
 
-CONV_WEIGHT_GRAD_BACKENDS = ("xla", "onednn")
+CONV_BACKENDS = ("xla", "onednn")
 _NHWC = ("NHWC", "HWIO", "NHWC")
 
 
-def check_conv_weight_grad(backend: str) -> str:
+def check_conv_backend(backend: str) -> str:
     """``backend`` if it is usable here; ValueError for an unknown name, OneDNNUnavailable (what is missing).
 
-    ``"onednn"`` builds and registers the custom call now (seconds the first time on a machine,
-    cached after), so that a missing oneDNN or compiler is reported before any work starts.
+    ``"onednn"`` builds and registers the custom calls now (seconds the first time on a
+    machine, cached after), so that a missing oneDNN or compiler is reported before work starts.
     """
-    if backend not in CONV_WEIGHT_GRAD_BACKENDS:
-        raise ValueError(f"conv_weight_grad must be one of {list(CONV_WEIGHT_GRAD_BACKENDS)}, got {backend!r}")
+    if backend not in CONV_BACKENDS:
+        raise ValueError(f"conv_backend must be one of {list(CONV_BACKENDS)}, got {backend!r}")
     if backend == "onednn":
         register()
     return backend
@@ -51,24 +53,44 @@ def check_conv_weight_grad(backend: str) -> str:
 
 def conv_general_dilated_for(backend: str):
     """The ``conv_general_dilated`` for ``flax.linen.Conv(conv_general_dilated=...)`` of ``backend``."""
-    check_conv_weight_grad(backend)
+    check_conv_backend(backend)
     return lax.conv_general_dilated if backend == "xla" else conv_general_dilated_onednn
+
+
+def _attributes(strides, padding):
+    (pt, pb), (pl, pr) = padding
+    return dict(stride_h=np.int64(strides[0]), stride_w=np.int64(strides[1]), pad_top=np.int64(pt),
+                pad_bottom=np.int64(pb), pad_left=np.int64(pl), pad_right=np.int64(pr))
+
+
+def conv_forward_onednn(x, w, strides, padding):
+    """A 2-D convolution by oneDNN (CPU only).
+
+    x (N, H, W, Ci) float32, w (KH, KW, Ci, Co) float32 (HWIO); strides (sh, sw); padding
+    ((top, bottom), (left, right)) of zeros, >= 0. Returns y (N, Ho, Wo, Co) float32 with
+    Ho = (H + top + bottom - KH) // sh + 1 (and W alike), the cross-correlation of
+    ``lax.conv_general_dilated``. Under ``vmap`` the call runs once per element.
+    """
+    register()
+    (pt, pb), (pl, pr) = padding
+    ho = (x.shape[1] + pt + pb - w.shape[0]) // strides[0] + 1
+    wo = (x.shape[2] + pl + pr - w.shape[1]) // strides[1] + 1
+    result = jax.ShapeDtypeStruct((x.shape[0], ho, wo, w.shape[-1]), jnp.float32)
+    return jax.ffi.ffi_call(FORWARD_TARGET, result, vmap_method="sequential")(x, w, **_attributes(strides, padding))
 
 
 def conv_weight_grad_onednn(x, dy, kernel_size, strides, padding):
     """Kernel gradient of a 2-D convolution by oneDNN (CPU only).
 
     x (N, H, W, Ci) float32 (the convolution's input), dy (N, Ho, Wo, Co) float32 (the
-    gradient of its output); kernel_size (KH, KW); strides (sh, sw); padding ((top, bottom),
-    (left, right)) of zeros, >= 0. Returns dw (KH, KW, Ci, Co) float32 (HWIO), the gradient of
+    gradient of its output); kernel_size (KH, KW); strides, padding as
+    :func:`conv_forward_onednn`. Returns dw (KH, KW, Ci, Co) float32 (HWIO), the gradient of
     ``sum(dy * conv(x, w))`` with respect to w. Under ``vmap`` the call runs once per element.
     """
-    target = register()
-    (pt, pb), (pl, pr) = padding
+    register()
     result = jax.ShapeDtypeStruct((*kernel_size, x.shape[-1], dy.shape[-1]), jnp.float32)
-    call = jax.ffi.ffi_call(target, result, vmap_method="sequential")
-    return call(x, dy, stride_h=np.int64(strides[0]), stride_w=np.int64(strides[1]), pad_top=np.int64(pt),
-                pad_bottom=np.int64(pb), pad_left=np.int64(pl), pad_right=np.int64(pr))
+    return jax.ffi.ffi_call(WEIGHT_GRAD_TARGET, result, vmap_method="sequential")(x, dy,
+                                                                                 **_attributes(strides, padding))
 
 
 def _check_supported(lhs, rhs, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
@@ -86,22 +108,22 @@ def _check_supported(lhs, rhs, lhs_dilation, rhs_dilation, dimension_numbers, fe
         raise ValueError(f"{name}: feature_group_count and batch_group_count must be 1, "
                          f"got {feature_group_count}, {batch_group_count}")
     if lhs.dtype != jnp.float32 or rhs.dtype != jnp.float32 or preferred_element_type not in (None, jnp.float32):
-        raise ValueError(f"{name}: float32 only (use conv_weight_grad='xla' for other dtypes), "
+        raise ValueError(f"{name}: float32 only (use conv_backend='xla' for other dtypes), "
                          f"got lhs {lhs.dtype}, rhs {rhs.dtype}, preferred_element_type {preferred_element_type}")
 
 
 def conv_general_dilated_onednn(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
                                 dimension_numbers=None, feature_group_count=1, batch_group_count=1, precision=None,
                                 preferred_element_type=None):
-    """``lax.conv_general_dilated`` (same signature) whose kernel gradient is oneDNN's on CPU.
+    """``lax.conv_general_dilated`` (same signature) run by oneDNN on CPU (module docstring).
 
-    lhs (N, H, W, Ci) float32, rhs (KH, KW, Ci, Co) float32 -> (N, Ho, Wo, Co) float32; the
-    forward value is XLA's, bit for bit. Unsupported arguments (module docstring) raise
-    ValueError at trace time.
+    lhs (N, H, W, Ci) float32, rhs (KH, KW, Ci, Co) float32 -> (N, Ho, Wo, Co) float32.
+    Unsupported arguments raise ValueError at trace time; ``precision`` applies to XLA's
+    convolutions (the input gradient, and everything off CPU).
     """
     _check_supported(lhs, rhs, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count, batch_group_count,
                      preferred_element_type)
-    register()  # here, not only in the backward pass: a missing oneDNN is reported at the first trace
+    register()  # here, not only when lowering: a missing oneDNN is reported at the first trace
     strides = tuple(int(s) for s in window_strides)
     if isinstance(padding, str):
         pads = lax.padtype_to_pads(lhs.shape[1:3], rhs.shape[:2], strides, padding)
@@ -119,11 +141,12 @@ def _xla_conv(x, w, strides, pads, precision):
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
 def _conv(x, w, strides, pads, precision):
-    return _xla_conv(x, w, strides, pads, precision)
+    return lax.platform_dependent(x, w, cpu=lambda x, w: conv_forward_onednn(x, w, strides, pads),
+                                  default=lambda x, w: _xla_conv(x, w, strides, pads, precision))
 
 
 def _conv_fwd(x, w, strides, pads, precision):
-    return _xla_conv(x, w, strides, pads, precision), (x, w)
+    return _conv(x, w, strides, pads, precision), (x, w)
 
 
 def _conv_bwd(strides, pads, precision, residuals, dy):

@@ -31,13 +31,13 @@ class Conv3x3Reflect(nn.Module):
 
     features: int
     dtype: Any = jnp.float32
-    conv_weight_grad: str = "xla"
+    conv_backend: str = "xla"
 
     @nn.compact
     def __call__(self, x):
         x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
         return nn.Conv(self.features, (3, 3), padding="VALID", dtype=self.dtype, name="conv",
-                       conv_general_dilated=conv_general_dilated_for(self.conv_weight_grad))(x)
+                       conv_general_dilated=conv_general_dilated_for(self.conv_backend))(x)
 
 
 def _upsample2(x):
@@ -50,11 +50,11 @@ class DepthDecoder(nn.Module):
 
     channels: tuple = DECODER_CHANNELS
     dtype: Any = jnp.float32
-    conv_weight_grad: str = "xla"
+    conv_backend: str = "xla"
 
     @nn.compact
     def __call__(self, features):
-        conv = functools.partial(Conv3x3Reflect, dtype=self.dtype, conv_weight_grad=self.conv_weight_grad)
+        conv = functools.partial(Conv3x3Reflect, dtype=self.dtype, conv_backend=self.conv_backend)
         x = features[-1]
         for i in range(4, -1, -1):
             x = nn.elu(conv(self.channels[i], name=f"upconv_{i}_0")(x))
@@ -70,20 +70,20 @@ class DepthNet(nn.Module):
     """images (B, H, W, 3) in [0, 1] (H, W multiples of 32) -> disparity (B, H, W, 1) float32 in (0, 1).
 
     ``stage_sizes`` / ``width_divisor``: smaller networks for tests (defaults: Monodepth2's).
-    ``conv_weight_grad``: "xla" | "onednn", the code of the kernel gradients (:mod:`raumvo_jax.nets.conv`).
+    ``conv_backend``: "xla" | "onednn", the library that runs the convolutions (:mod:`raumvo_jax.nets.conv`).
     """
 
     dtype: Any = jnp.float32
     stage_sizes: tuple = (2, 2, 2, 2)
     width_divisor: int = 1
-    conv_weight_grad: str = "xla"
+    conv_backend: str = "xla"
 
     @nn.compact
     def __call__(self, images, train: bool = False):
         features = ResNet18Encoder(3, tuple(self.stage_sizes), self.width_divisor, dtype=self.dtype,
-                                   conv_weight_grad=self.conv_weight_grad, name="encoder")(images, train)
+                                   conv_backend=self.conv_backend, name="encoder")(images, train)
         channels = tuple(max(c // self.width_divisor, 1) for c in DECODER_CHANNELS)
-        return DepthDecoder(channels, dtype=self.dtype, conv_weight_grad=self.conv_weight_grad,
+        return DepthDecoder(channels, dtype=self.dtype, conv_backend=self.conv_backend,
                             name="decoder")(features)
 
 

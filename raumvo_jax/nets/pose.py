@@ -36,13 +36,13 @@ class PoseDecoder(nn.Module):
     channels: int = 256
     translation_scale: float = POSE_OUTPUT_SCALE
     rotation_scale: float = POSE_OUTPUT_SCALE
-    conv_weight_grad: str = "xla"
+    conv_backend: str = "xla"
 
     @nn.compact
     def __call__(self, feature):
         c = self.channels
         conv = functools.partial(nn.Conv, dtype=self.dtype,
-                                 conv_general_dilated=conv_general_dilated_for(self.conv_weight_grad))
+                                 conv_general_dilated=conv_general_dilated_for(self.conv_backend))
         x = nn.relu(conv(c, (1, 1), name="squeeze")(feature))
         x = nn.relu(conv(c, (3, 3), padding=((1, 1), (1, 1)), name="pose_0")(x))
         x = nn.relu(conv(c, (3, 3), padding=((1, 1), (1, 1)), name="pose_1")(x))
@@ -56,7 +56,7 @@ class PoseNet(nn.Module):
     """(image_a, image_b) each (B, H, W, 3) in [0, 1] -> (B, 6) ``[t, omega]`` of ``T_a_b``.
 
     ``stage_sizes`` / ``width_divisor``: smaller networks for tests (defaults: the paper's).
-    ``conv_weight_grad``: "xla" | "onednn", the code of the kernel gradients (:mod:`raumvo_jax.nets.conv`).
+    ``conv_backend``: "xla" | "onednn", the library that runs the convolutions (:mod:`raumvo_jax.nets.conv`).
     """
 
     dtype: Any = jnp.float32
@@ -64,7 +64,7 @@ class PoseNet(nn.Module):
     width_divisor: int = 1
     translation_scale: float = POSE_OUTPUT_SCALE
     rotation_scale: float = POSE_OUTPUT_SCALE
-    conv_weight_grad: str = "xla"
+    conv_backend: str = "xla"
 
     @nn.compact
     def __call__(self, image_a, image_b, train: bool = False):
@@ -74,7 +74,7 @@ class PoseNet(nn.Module):
             )
         x = jnp.concatenate([image_a, image_b], axis=-1)
         features = ResNet18Encoder(6, tuple(self.stage_sizes), self.width_divisor, dtype=self.dtype,
-                                   conv_weight_grad=self.conv_weight_grad, name="encoder")(x, train)
+                                   conv_backend=self.conv_backend, name="encoder")(x, train)
         return PoseDecoder(dtype=self.dtype, channels=256 // self.width_divisor, translation_scale=self.translation_scale,
-                           rotation_scale=self.rotation_scale, conv_weight_grad=self.conv_weight_grad,
+                           rotation_scale=self.rotation_scale, conv_backend=self.conv_backend,
                            name="decoder")(features[-1])

@@ -4,8 +4,8 @@ Padding is explicit and symmetric (((1, 1), (1, 1)) for 3x3 convs and the
 max-pool, ((3, 3), (3, 3)) for the 7x7 stem) so that torchvision weights give
 the same features (``'SAME'`` pads (0, 1) on even sizes with stride 2).
 BatchNorm follows torchvision: eps 1e-5, momentum 0.1 (Flax momentum 0.9).
-``conv_weight_grad`` ("xla" | "onednn") picks the code of the convolutions'
-kernel gradients (:mod:`raumvo_jax.nets.conv`); values and parameters are the same.
+``conv_backend`` ("xla" | "onednn") picks the library that runs the convolutions
+(:mod:`raumvo_jax.nets.conv`); parameters are the same, values equal to float32 rounding.
 
 ``ResNet18Encoder(num_input_channels)(x, train) -> [f0, ..., f4]`` returns
 Monodepth2's five feature maps: after the stem ReLU (64 ch, 1/2), after each
@@ -21,10 +21,11 @@ from typing import Any
 
 import flax.linen as nn
 import jax.numpy as jnp
+from jax import lax
 
 from raumvo_jax.nets.conv import conv_general_dilated_for
 
-__all__ = ["ResNet18Encoder", "BasicBlock", "ENCODER_CHANNELS", "normalize_input"]
+__all__ = ["ResNet18Encoder", "BasicBlock", "ENCODER_CHANNELS", "normalize_input", "max_pool_3x3_stride2"]
 
 ENCODER_CHANNELS = (64, 64, 128, 256, 512)
 
@@ -38,6 +39,28 @@ def normalize_input(images):
     return (images - _MEAN) / _STD
 
 
+def max_pool_3x3_stride2(x):
+    """torchvision's stem max-pool (3x3, stride 2, padding 1): (B, H, W, C) -> (B, ceil(H/2), ceil(W/2), C).
+
+    The maximum of the nine strided views of the -inf padded input: the same values as
+    ``nn.max_pool(x, (3, 3), (2, 2), ((1, 1), (1, 1)))``, but its gradient is elementwise
+    selects that XLA fuses, where reduce_window's select-and-scatter became a window reduction
+    over four s32 index arrays on CPU (fwd + bwd at (8, 96, 320, 64): 0.43 s -> 0.12-0.15 s,
+    one core). Tied maxima split a window's gradient between them (``lax.max``'s rule, half
+    to each side of a tie; the total is kept) instead of the first one taking it all; after
+    the stem's ReLU the ties are zeros, whose gradient the ReLU discards either way.
+    """
+    b, h, w, c = x.shape
+    padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+    out = None
+    for i in range(3):
+        for j in range(3):
+            view = lax.slice(padded, (0, i, j, 0), (b, i + 2 * ho - 1, j + 2 * wo - 1, c), (1, 2, 2, 1))
+            out = view if out is None else jnp.maximum(out, view)
+    return out
+
+
 def _batch_norm(train: bool, name: str, dtype: Any):
     return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, dtype=dtype, name=name)
 
@@ -48,13 +71,13 @@ class BasicBlock(nn.Module):
     features: int
     strides: int = 1
     dtype: Any = jnp.float32
-    conv_weight_grad: str = "xla"
+    conv_backend: str = "xla"
 
     @nn.compact
     def __call__(self, x, train: bool):
         conv = lambda f, k, s, p, name: nn.Conv(  # noqa: E731
             f, (k, k), strides=(s, s), padding=p, use_bias=False, dtype=self.dtype, name=name,
-            conv_general_dilated=conv_general_dilated_for(self.conv_weight_grad)
+            conv_general_dilated=conv_general_dilated_for(self.conv_backend)
         )
         residual = x
         y = conv(self.features, 3, self.strides, ((1, 1), (1, 1)), "conv1")(x)
@@ -82,7 +105,7 @@ class ResNet18Encoder(nn.Module):
     stage_sizes: Sequence[int] = (2, 2, 2, 2)
     width_divisor: int = 1
     dtype: Any = jnp.float32
-    conv_weight_grad: str = "xla"
+    conv_backend: str = "xla"
 
     @nn.compact
     def __call__(self, images, train: bool):
@@ -96,13 +119,14 @@ class ResNet18Encoder(nn.Module):
         x = normalize_input(images).astype(self.dtype)
         widths = [c // self.width_divisor for c in ENCODER_CHANNELS]
         x = nn.Conv(widths[0], (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False, dtype=self.dtype,
-                    name="conv1", conv_general_dilated=conv_general_dilated_for(self.conv_weight_grad))(x)
+                    name="conv1", conv_general_dilated=conv_general_dilated_for(self.conv_backend))(x)
         x = nn.relu(_batch_norm(train, "bn1", self.dtype)(x))
         features = [x]
-        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        x = max_pool_3x3_stride2(x)
         for stage, (width, blocks) in enumerate(zip(widths[1:], self.stage_sizes)):
             for block in range(blocks):
                 strides = 2 if stage > 0 and block == 0 else 1
-                x = BasicBlock(width, strides, dtype=self.dtype, conv_weight_grad=self.conv_weight_grad, name=f"layer{stage + 1}_{block}")(x, train)
+                x = BasicBlock(width, strides, dtype=self.dtype, conv_backend=self.conv_backend,
+                               name=f"layer{stage + 1}_{block}")(x, train)
             features.append(x)
         return features

@@ -69,9 +69,9 @@ def _predict_functions(config: dict):
 
 
 def _make_predict_functions(config: dict):
-    # Inference takes no gradient: XLA's convolutions whatever the run trained with, so that a
-    # run trained with conv_weight_grad="onednn" loads where oneDNN is not installed.
-    depth_net, pose_net = make_models({**config["model"], "conv_weight_grad": "xla"})
+    # XLA's convolutions whatever the run trained with (the same values to float32 rounding),
+    # so that a run trained with conv_backend="onednn" loads where oneDNN is not installed.
+    depth_net, pose_net = make_models({**config["model"], "conv_backend": "xla"})
     min_depth = float(config["model"]["min_depth"])
     max_depth = float(config["model"]["max_depth"])
 

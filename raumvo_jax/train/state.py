@@ -18,11 +18,11 @@ import numpy as np
 import optax
 
 from raumvo_jax.nets import DepthNet, PoseNet
-from raumvo_jax.nets.conv import OneDNNUnavailable, check_conv_weight_grad
+from raumvo_jax.nets.conv import OneDNNUnavailable, check_conv_backend
 from raumvo_jax.nets.pose import POSE_OUTPUT_SCALE
 
 __all__ = ["TrainState", "create_train_state", "abstract_train_state", "make_models", "make_optimizer", "set_learning_rate",
-           "learning_rate", "compute_dtype", "conv_weight_grad"]
+           "learning_rate", "compute_dtype", "conv_backend"]
 
 
 class TrainState(flax.struct.PyTreeNode):
@@ -43,31 +43,31 @@ def compute_dtype(model_config: dict):
     return names[name]
 
 
-def conv_weight_grad(model_config: dict) -> str:
-    """The config's ``model.conv_weight_grad`` ("xla", the default, or "onednn"), checked usable here.
+def conv_backend(model_config: dict) -> str:
+    """The config's ``model.conv_backend`` ("xla", the default, or "onednn"), checked usable here.
 
     "onednn" (:mod:`raumvo_jax.nets.conv`) is built now, so that a missing oneDNN or compiler
     is one clear ValueError before any work starts; it needs ``model.dtype`` float32.
     """
-    name = model_config.get("conv_weight_grad", "xla")
+    name = model_config.get("conv_backend", "xla")
     if name == "onednn" and compute_dtype(model_config) != jnp.float32:
-        raise ValueError(f"config model.conv_weight_grad='onednn' needs model.dtype 'float32', "
+        raise ValueError(f"config model.conv_backend='onednn' needs model.dtype 'float32', "
                          f"got {model_config.get('dtype')!r}")
     try:
-        check_conv_weight_grad(name)
+        check_conv_backend(name)
     except (ValueError, OneDNNUnavailable) as exc:
-        raise ValueError(f"config model.conv_weight_grad={name!r}: {exc}") from exc
+        raise ValueError(f"config model.conv_backend={name!r}: {exc}") from exc
     return name
 
 
 def make_models(model_config: dict):
     """``(DepthNet, PoseNet)`` modules for a config's ``model`` section."""
     dtype = compute_dtype(model_config)
-    backend = conv_weight_grad(model_config)
+    backend = conv_backend(model_config)
     sizes = tuple(model_config.get("encoder_blocks", (2, 2, 2, 2)))
     divisor = int(model_config.get("width_divisor", 1))
-    return (DepthNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor, conv_weight_grad=backend),
-            PoseNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor, conv_weight_grad=backend,
+    return (DepthNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor, conv_backend=backend),
+            PoseNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor, conv_backend=backend,
                     translation_scale=float(model_config.get("pose_translation_scale", POSE_OUTPUT_SCALE)),
                     rotation_scale=float(model_config.get("pose_rotation_scale", POSE_OUTPUT_SCALE))))
 
@@ -140,8 +140,8 @@ def abstract_train_state(config: dict) -> TrainState:
     The restore target of a checkpoint (:func:`raumvo_jax.train.checkpoint.restore_checkpoint`).
     """
     width, height = config["data"]["image_size"]
-    # Shapes only: the kernel-gradient backend changes no parameter, so XLA's (always available).
-    depth_net, pose_net = make_models({**config["model"], "conv_weight_grad": "xla"})
+    # Shapes only: the convolution backend changes no parameter, so XLA's (always available).
+    depth_net, pose_net = make_models({**config["model"], "conv_backend": "xla"})
     dummy = jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32)
     key = jax.random.key(0)
     depth_vars = jax.eval_shape(lambda x: depth_net.init(key, x, train=False), dummy)

@@ -1,4 +1,4 @@
-"""Builds, caches and registers the oneDNN kernel-gradient custom call (``conv_weight_grad.cc``).
+"""Builds, caches and registers the oneDNN convolution custom calls (``conv_onednn.cc``).
 
 Needs the optional extra ``raumvo-jax[onednn]`` (PyPI's ``onednn-cpu-gomp`` and
 ``onednn-devel-cpu-gomp``: oneDNN's library and headers, CPU only, GNU OpenMP) and a C++17
@@ -10,8 +10,9 @@ on (source, compiler and its version, flags, oneDNN and jaxlib header versions, 
 a stale build is never loaded, and the file appears by an atomic rename, so concurrent first
 uses cannot load a half-written library.
 
-``register() -> target name`` does all of that once per process and registers the handler with
-``jax.ffi.register_ffi_target(..., platform="cpu")``; :class:`OneDNNUnavailable` says what is
+``register()`` does all of that once per process and registers the two handlers (forward
+convolution, kernel gradient) with ``jax.ffi.register_ffi_target(..., platform="cpu")`` as
+:data:`FORWARD_TARGET` and :data:`WEIGHT_GRAD_TARGET`; :class:`OneDNNUnavailable` says what is
 missing. Used by :mod:`raumvo_jax.nets.conv`.
 """
 
@@ -26,21 +27,22 @@ import shutil
 import subprocess
 import threading
 
-__all__ = ["OneDNNUnavailable", "register", "TARGET_NAME", "INSTALL_HINT"]
+__all__ = ["OneDNNUnavailable", "register", "FORWARD_TARGET", "WEIGHT_GRAD_TARGET", "INSTALL_HINT"]
 
-TARGET_NAME = "raumvo_onednn_conv_weight_grad"
+FORWARD_TARGET = "raumvo_onednn_conv_forward"
+WEIGHT_GRAD_TARGET = "raumvo_onednn_conv_weight_grad"
 INSTALL_HINT = "pip install 'raumvo-jax[onednn]' (onednn-cpu-gomp and onednn-devel-cpu-gomp; Linux x86-64)"
-_SOURCE = pathlib.Path(__file__).with_name("conv_weight_grad.cc")
+_SOURCE = pathlib.Path(__file__).with_name("conv_onednn.cc")
 _LIBRARY_DIST = "onednn-cpu-gomp"
 _HEADERS_DIST = "onednn-devel-cpu-gomp"
 _FLAGS = ("-O2", "-std=c++17", "-shared", "-fPIC", "-w")
 
 _lock = threading.Lock()
-_registered: str | None = None
+_registered = False
 
 
 class OneDNNUnavailable(RuntimeError):
-    """The oneDNN custom call cannot be built here (oneDNN, its headers or a compiler missing)."""
+    """The oneDNN custom calls cannot be built here (oneDNN, its headers or a compiler missing)."""
 
 
 def _dist_file(dist_name: str, relative_suffix: str) -> pathlib.Path:
@@ -61,7 +63,7 @@ def _compiler() -> str:
     for name in (os.environ.get("CXX"), "g++", "c++"):
         if name and (path := shutil.which(name)):
             return path
-    raise OneDNNUnavailable("no C++ compiler found to build the oneDNN custom call (set $CXX or install g++)")
+    raise OneDNNUnavailable("no C++ compiler found to build the oneDNN custom calls (set $CXX or install g++)")
 
 
 def _cache_dir() -> pathlib.Path:
@@ -90,14 +92,14 @@ def _build_plan() -> tuple[pathlib.Path, list[str]]:
                  (include_dir / "oneapi/dnnl/dnnl_version.h").read_bytes(), os.fsencode(library),
                  (ffi_include / "xla/ffi/api/c_api.h").read_bytes(), (ffi_include / "xla/ffi/api/ffi.h").read_bytes()):
         digest.update(hashlib.sha256(part).digest())
-    target = _cache_dir() / f"conv_weight_grad-{digest.hexdigest()[:20]}.so"
+    target = _cache_dir() / f"conv_onednn-{digest.hexdigest()[:20]}.so"
     cmd = [cxx, *_FLAGS, f"-I{ffi_include}", f"-I{include_dir}", os.fspath(_SOURCE),
            f"-L{library.parent}", "-ldnnl", f"-Wl,-rpath,{library.parent}"]
     return target, cmd
 
 
 def _build() -> pathlib.Path:
-    """Compile (or find the cached build of) the custom call; returns the shared library's path."""
+    """Compile (or find the cached build of) the custom calls; returns the shared library's path."""
     from raumvo_jax._atomic import atomic_path
 
     target, cmd = _build_plan()
@@ -107,18 +109,19 @@ def _build() -> pathlib.Path:
         cmd = [*cmd, "-o", tmp]
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode:
-            raise OneDNNUnavailable(f"building the oneDNN custom call failed ({' '.join(cmd)}):\n{out.stderr[-2000:]}")
+            raise OneDNNUnavailable(f"building the oneDNN custom calls failed ({' '.join(cmd)}):\n{out.stderr[-2000:]}")
     return target
 
 
-def register() -> str:
-    """Build if needed, load and register the custom call for the CPU platform (once); its target name."""
+def register() -> None:
+    """Build if needed, load and register the custom calls for the CPU platform (once per process)."""
     global _registered
     with _lock:
-        if _registered is None:
+        if not _registered:
             import jax
 
             library = ctypes.CDLL(os.fspath(_build()))
-            jax.ffi.register_ffi_target(TARGET_NAME, jax.ffi.pycapsule(library.RaumvoConvWeightGrad), platform="cpu")
-            _registered = TARGET_NAME
-        return _registered
+            jax.ffi.register_ffi_target(FORWARD_TARGET, jax.ffi.pycapsule(library.RaumvoConvForward), platform="cpu")
+            jax.ffi.register_ffi_target(WEIGHT_GRAD_TARGET, jax.ffi.pycapsule(library.RaumvoConvWeightGrad),
+                                        platform="cpu")
+            _registered = True
