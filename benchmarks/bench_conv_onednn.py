@@ -109,16 +109,19 @@ def main() -> int:
             row[f"{n}_cpu_s"] = statistics.median(t[0] for t in ts)
             row[f"{n}_wall_s"] = statistics.median(t[1] for t in ts)
         rows.append(row)
-        cells = "  ".join(f"{part} xla {row[f'{part}_xla_cpu_s']:.3f} s ({gflop / row[f'{part}_xla_cpu_s']:5.1f}/s) "
-                          f"onednn {row[f'{part}_onednn_cpu_s']:.3f} s ({gflop / row[f'{part}_onednn_cpu_s']:5.1f}/s) "
-                          f"x{row[f'{part}_xla_cpu_s'] / row[f'{part}_onednn_cpu_s']:.2f}" for part in ("fwd", "dw"))
-        print(f"{name:<36} x{uses} {gflop:6.2f} GFLOP  {cells}  max rel diff fwd {rel_diff['fwd']:.1e} dw {rel_diff['dw']:.1e}",
-              flush=True)
+        cells = []
+        for part in ("fwd", "dw"):
+            xla_s, onednn_s = row[f"{part}_xla_cpu_s"], row[f"{part}_onednn_cpu_s"]
+            cells.append(f"{part} xla {xla_s:.3f} s ({gflop / xla_s:5.1f}/s) onednn {onednn_s:.3f} s "
+                         f"({gflop / onednn_s:5.1f}/s) x{xla_s / onednn_s:.2f}")
+        print(f"{name:<36} x{uses} {gflop:6.2f} GFLOP  {'  '.join(cells)}  max rel diff fwd {rel_diff['fwd']:.1e} "
+              f"dw {rel_diff['dw']:.1e}", flush=True)
     sums = {n: sum(r["uses_per_step"] * r[f"{n}_cpu_s"] for r in rows)
             for n in ("fwd_xla", "fwd_onednn", "dw_xla", "dw_onednn")}
-    print(f"per training step (each row times its uses), CPU s: forward xla {sums['fwd_xla']:.3f}, onednn {sums['fwd_onednn']:.3f} "
-          f"(x{sums['fwd_xla'] / sums['fwd_onednn']:.2f}); kernel gradient xla {sums['dw_xla']:.3f}, onednn "
-          f"{sums['dw_onednn']:.3f} (x{sums['dw_xla'] / sums['dw_onednn']:.2f}); load average {os.getloadavg()[0]:.1f}, affinity {sorted(os.sched_getaffinity(0))}, "
+    print(f"per training step (each row times its uses), CPU s: forward xla {sums['fwd_xla']:.3f}, onednn "
+          f"{sums['fwd_onednn']:.3f} (x{sums['fwd_xla'] / sums['fwd_onednn']:.2f}); kernel gradient xla "
+          f"{sums['dw_xla']:.3f}, onednn {sums['dw_onednn']:.3f} (x{sums['dw_xla'] / sums['dw_onednn']:.2f}); "
+          f"load average {os.getloadavg()[0]:.1f}, affinity {sorted(os.sched_getaffinity(0))}, "
           f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}")
     print(json.dumps({"benchmark": "conv_onednn", "layers": rows, "sums_cpu_s": sums, "loadavg_1min": os.getloadavg()[0],
                       "affinity": sorted(os.sched_getaffinity(0)), "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
