@@ -8,7 +8,7 @@ and consensus robust mode; flags select cells and solvers.
     PYTHONPATH=. python benchmarks/bench_f2f.py [--scenes 32] [--quick] [--no-kitti]
         [--no-timing] [--no-grid] [--no-five-point] [--solvers f2f,f2f+cau,f2f+cons]
         [--motions random,car] [--N 50,200,500] [--noise 0,0.5,1] [--outliers 0,0.1,0.3]
-        [--starts gt,2,5,10,identity]
+        [--starts gt,2,5,10,identity] [--seed 0]
 """
 
 from __future__ import annotations
@@ -68,7 +68,8 @@ def synthetic_grid(args):
     print(header)
     for motion, N, noise, outl in itertools.product(motions, Ns, args.noise, args.outliers):
         # A stable seed per cell (Python's hash() of a str differs per process).
-        seed = zlib.crc32(repr((motion, N, noise, outl)).encode())
+        # --seed k > 0 gives another scene set (k = 0: the sets of earlier notes).
+        seed = zlib.crc32(repr((motion, N, noise, outl) + ((args.seed,) if args.seed else ())).encode())
         rng = np.random.default_rng(seed)
         sc = make_two_view_scenes(args.scenes, N, rng=rng, noise_px=noise, outlier_fraction=outl, motion=motion)
         fa = jnp.asarray(camera.bearings_from_pixels(sc.keypoints_a, sc.K), jnp.float32)
@@ -215,6 +216,7 @@ def main(argv=None):
     p.add_argument("--noise", type=_csv(float), default=(0.0, 0.5, 1.0))
     p.add_argument("--outliers", type=_csv(float), default=(0.0, 0.1, 0.3))
     p.add_argument("--starts", type=_csv(str), default=STARTS)
+    p.add_argument("--seed", type=int, default=0, help="scene-set salt: 0 = the default sets, k > 0 another set per cell")
     p.add_argument("--data", default=os.environ.get("RAUMVO_SHARED_DATA", str(pathlib.Path(__file__).resolve().parents[2] / "shared" / "data")))
     args = p.parse_args(argv)
     result = dict(device=str(jax.devices()[0]), scenes_per_cell=args.scenes, dtype="float32")

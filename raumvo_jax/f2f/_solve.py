@@ -21,8 +21,10 @@ data, fewer than 9 matches, all weights zero).
 
 Parametrisation (5 unknowns, no gauge freedom): ``R = R_0 exp(delta)``,
 ``t = exp_{t_0}(B dt)`` (the sphere's exponential map) with ``t_0`` the
-smallest eigenvector of ``M(R_0)`` and ``B`` (3x2) an orthonormal basis of its
-tangent plane. ``t`` and
+translation of the linear (8-point) essential matrix, found by inverse
+iteration with the Cholesky factor from the best essential matrix at ``R_0``
+(the robust rounds and ``adjoint="unrolled"``: the smallest eigenvector of
+``M(R_0)``), and ``B`` (3x2) an orthonormal basis of its tangent plane. ``t`` and
 ``-t`` give the same cost; the sign is fixed afterwards by a cheirality vote
 over all matches.
 
@@ -466,8 +468,53 @@ def _levenberg_marquardt(rtol, atol):
     return eqx.tree_at(lambda sv: sv.search, solver, _TrustRegion())
 
 
-def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol):
+# Inverse-iteration steps of the epipolar translation origin (see _epipolar_translation).
+EPIPOLAR_ITERATIONS = 4
+
+
+def _epipolar_translation(L, E_start, fallback):
+    """Translation direction of the linear (8-point) essential matrix, near ``E_start``.
+
+    The unit ``vec(E)`` minimising ``vec(E)^T A vec(E)`` without the
+    constraint ``E = [t]_x R`` is the smallest eigenvector of ``A``; it is
+    approached by ``EPIPOLAR_ITERATIONS`` steps of inverse iteration with the
+    Cholesky factor ``L`` of ``A + mu I`` from ``E_start`` (the best essential
+    matrix at the start rotation; in a degenerate scene, e.g. a pure rotation
+    with its 3-dimensional null space, the iteration stays near it). ``t`` is
+    the left null vector of that ``E`` (``E^T t = 0``): the largest cross
+    product of two of its rows. Falls back to ``fallback`` if the result is
+    not finite or ``E`` has rank < 2. Unit (3,), sign arbitrary.
+    """
+    x = E_start.reshape(9)
+    for _ in range(EPIPOLAR_ITERATIONS):
+        x = jax.scipy.linalg.cho_solve((L, True), x)
+        x = x / jnp.linalg.norm(x)
+    E = x.reshape(3, 3)
+    crosses = jnp.stack([jnp.cross(E[0], E[1]), jnp.cross(E[1], E[2]), jnp.cross(E[2], E[0])])
+    norms2 = jnp.sum(crosses * crosses, -1)
+    k = jnp.argmax(norms2)
+    n2 = norms2[k]
+    usable = jnp.isfinite(n2) & (n2 > jnp.finfo(x.dtype).tiny / jnp.finfo(x.dtype).eps)
+    t = crosses[k] / jnp.sqrt(jnp.where(usable, n2, jnp.ones_like(n2)))
+    return jnp.where(usable, t, fallback)
+
+
+def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol, epipolar_origin=False):
     """One LM solve on the compact residuals from chart origin R0. Returns (R, t, ok, steps).
+
+    The translation origin t0 is the smallest eigenvector of ``M(R0)`` (the best
+    t at the start rotation) or, with ``epipolar_origin``, the translation of
+    the linear essential matrix (:func:`_epipolar_translation`). Why the
+    latter: from a start 10 degrees off, the eigenvector of ``M(R0)`` is often
+    far from the truth (median 56, up to 90 degrees; N = 200, 1 px) and LM
+    then ends in a local minimum of ``lambda_min(M(R))`` (about 1.5% of such
+    solves, with the two smallest eigenvalues nearly equal there), while the
+    linear solution's translation does not depend on the start (median 3-4,
+    max ~15 degrees) and needs fewer steps. The robust rounds keep ``M(R0)``
+    (they start from the previous round's solution), and so does
+    ``adjoint="unrolled"``: a truncated solve there is meant to depend on (and
+    pass gradients to) the start, and with the start-independent origin three
+    steps converge so far that this dependence nearly vanishes on some pairs.
 
     The chart set-up (ridge, residual scale, translation origin t0 and its
     basis) does not move a converged solution, so under the implicit adjoint it
@@ -479,6 +526,8 @@ def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol):
     L = _ridged_cholesky(A_normalised, setup)
     M0 = setup(_moment_from_epipolar(A_normalised, R0))
     t0 = jnp.linalg.eigh(M0)[1][:, 0]
+    if epipolar_origin:
+        t0 = _epipolar_translation(setup(L), setup(so3.hat(t0) @ R0), t0)
     basis = _tangent_basis(t0)
     # optimistix's LM starts with damping lambda = 1 (step size 1) and only
     # relaxes it by 3.5x per very well predicted step. Scale the residuals so
@@ -527,7 +576,9 @@ def _solve_pair(fa, fb, w, R_init, *, adjoint, max_steps, robust, rtol, atol, mi
     if robust is None:
         # A is built once (O(81 N)) and reused for the outputs below.
         A_final = epipolar_moment(fa, fb, w)
-        R, t, ok, steps = _lm_solve(normalise(A_final, w), R0, y0, adjoint, max_steps, rtol, atol)
+        R, t, ok, steps = _lm_solve(
+            normalise(A_final, w), R0, y0, adjoint, max_steps, rtol, atol, epipolar_origin=adjoint != "unrolled"
+        )
         w_final = w
     else:
         # Round 0 solves on the consensus inliers (all matches without a
@@ -679,7 +730,7 @@ def solve_f2f(
     gradient; pairs that are not valid get zero gradient through all outputs
     (``stop_gradient``), never NaN. The robust weight factors are constants
     for differentiation (see :class:`Robust`). The chart's translation origin
-    (an eigenvector of ``M(R_init)``) is not differentiated.
+    (see the module docstring) is not differentiated, except under ``"unrolled"``.
     """
     name = "f2f.solve_f2f"
     if adjoint not in ADJOINTS:
