@@ -429,7 +429,12 @@ class _UnrolledAdjoint(optx.AbstractAdjoint):
 
 # The rounding-floor stop (see _LevenbergMarquardt): the step LM proposes
 # next is predicted to lower the loss by less than STALL_FACTOR * eps * loss.
-STALL_FACTOR = 4.0
+# 16 (3x the ~5 eps rounding noise of the loss) rather than 4: with 4 a few pairs
+# still spent up to 5 more steps on the plateau (N = 200, 1 px, float32, start
+# 5 deg, 256 pairs: steps max 9 -> 5, p50 4 both) at the same accuracy
+# (deviation from a tight float64 solve: median 3.1e-4 -> 3.8e-4 deg, max
+# 1.9e-3 -> 2.4e-3 deg, the float32 input-rounding level).
+STALL_FACTOR = 16.0
 
 
 class _LevenbergMarquardt(optx.LevenbergMarquardt):
