@@ -42,7 +42,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import warnings
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import equinox.internal as eqxi
@@ -435,6 +435,10 @@ class _UnrolledAdjoint(optx.AbstractAdjoint):
 # (deviation from a tight float64 solve: median 3.1e-4 -> 3.8e-4 deg, max
 # 1.9e-3 -> 2.4e-3 deg, the float32 input-rounding level).
 STALL_FACTOR = 16.0
+# The robust (IRLS) rounds keep the earlier 4: their fixed point after a fixed
+# number of rounds depends on how far each round converges, and the robust modes'
+# measured behaviour (docs/notes/issue-4.md) is kept as it was.
+STALL_FACTOR_ROBUST = 4.0
 
 
 class _LevenbergMarquardt(optx.LevenbergMarquardt):
@@ -455,6 +459,8 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
     floor to far below it).
     """
 
+    stall_factor: ClassVar[float] = STALL_FACTOR
+
     def step(self, fn, y, args, options, state, tags):
         # After super().step, y is the last accepted iterate, state.f_info its
         # residual and Jacobian, and state.y_eval the next proposed point.
@@ -464,12 +470,18 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
         jdy = state.f_info.jac.mv(dy)
         predicted = -jnp.sum(f * jdy) - 0.5 * jnp.sum(jdy * jdy)  # = 0.5 (|f|^2 - |f + J dy|^2)
         loss = 0.5 * jnp.sum(f * f)
-        stalled = predicted <= STALL_FACTOR * jnp.finfo(f.dtype).eps * loss
+        stalled = predicted <= self.stall_factor * jnp.finfo(f.dtype).eps * loss
         return y, eqx.tree_at(lambda st: st.terminate, state, state.terminate | stalled), aux
 
 
-def _levenberg_marquardt(rtol, atol):
-    solver = _LevenbergMarquardt(rtol=rtol, atol=atol)
+class _RobustRoundLevenbergMarquardt(_LevenbergMarquardt):
+    """The LM of the robust rounds: the rounding-floor stop at ``STALL_FACTOR_ROBUST``."""
+
+    stall_factor: ClassVar[float] = STALL_FACTOR_ROBUST
+
+
+def _levenberg_marquardt(rtol, atol, robust_round=False):
+    solver = (_RobustRoundLevenbergMarquardt if robust_round else _LevenbergMarquardt)(rtol=rtol, atol=atol)
     return eqx.tree_at(lambda sv: sv.search, solver, _TrustRegion())
 
 
@@ -504,11 +516,14 @@ def _epipolar_translation(L, E_start, fallback):
     return jnp.where(usable, t, fallback)
 
 
-def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol, epipolar_origin=False):
+def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol, plain=False):
     """One LM solve on the compact residuals from chart origin R0. Returns (R, t, ok, steps).
 
-    The translation origin t0 is the smallest eigenvector of ``M(R0)`` (the best
-    t at the start rotation) or, with ``epipolar_origin``, the translation of
+    ``plain``: the plain (not robust) solve, which stops at the rounding floor
+    with ``STALL_FACTOR`` (robust rounds: ``STALL_FACTOR_ROBUST``) and, unless
+    ``adjoint="unrolled"``, takes its translation origin from the linear
+    essential matrix. The translation origin t0 is the smallest eigenvector of ``M(R0)`` (the best
+    t at the start rotation) or, for the plain solve, the translation of
     the linear essential matrix (:func:`_epipolar_translation`). Why the
     latter: from a start 10 degrees off, the eigenvector of ``M(R0)`` is often
     far from the truth (median 56, up to 90 degrees; N = 200, 1 px) and LM
@@ -531,7 +546,7 @@ def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol, epipolar_ori
     L = _ridged_cholesky(A_normalised, setup)
     M0 = setup(_moment_from_epipolar(A_normalised, R0))
     t0 = jnp.linalg.eigh(M0)[1][:, 0]
-    if epipolar_origin:
+    if plain and adjoint != "unrolled":
         t0 = _epipolar_translation(setup(L), setup(so3.hat(t0) @ R0), t0)
     basis = _tangent_basis(t0)
     # optimistix's LM starts with damping lambda = 1 (step size 1) and only
@@ -543,7 +558,7 @@ def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol, epipolar_ori
     h = setup(jnp.sum(J0 * J0) / 5.0)
     scale = jnp.where(h > 0, 1.0 / jnp.sqrt(LAMBDA_0 * jnp.where(h > 0, h, 1.0)), jnp.ones_like(h))
     L = L * scale
-    solver = _levenberg_marquardt(rtol, atol)
+    solver = _levenberg_marquardt(rtol, atol, robust_round=not plain)
     if adjoint == "unrolled":
         adj = _UnrolledAdjoint()
     else:
@@ -582,7 +597,7 @@ def _solve_pair(fa, fb, w, R_init, *, adjoint, max_steps, robust, rtol, atol, mi
         # A is built once (O(81 N)) and reused for the outputs below.
         A_final = epipolar_moment(fa, fb, w)
         R, t, ok, steps = _lm_solve(
-            normalise(A_final, w), R0, y0, adjoint, max_steps, rtol, atol, epipolar_origin=adjoint != "unrolled"
+            normalise(A_final, w), R0, y0, adjoint, max_steps, rtol, atol, plain=True
         )
         w_final = w
     else:
