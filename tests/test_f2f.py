@@ -150,6 +150,36 @@ def test_compact_cost_equals_eigenvalue_cost_and_gauss_newton_matrix():
 # Convergence and outputs.
 
 
+def test_translation_origin_is_the_linear_essential_matrix_translation(clean_scenes, scenes):
+    """The plain solve's chart origin (``_solve._epipolar_translation``), from a start
+    10 deg off (where the eigenvector of M(R0) is tens of degrees off): the translation
+    of the linear (8-point) essential matrix. Reference: numpy's smallest eigenvector of
+    A and the left null vector of that E by SVD; noise-free it is the true translation."""
+
+    def origin(A, R0):
+        t_M = jnp.linalg.eigh(_solve._moment_from_epipolar(A, R0))[1][:, 0]
+        L = _solve._ridged_cholesky(A, lambda x: x)
+        return _solve._epipolar_translation(L, so3.hat(t_M) @ R0, t_M)
+
+    def angle_deg(u, v):
+        return np.degrees(np.arccos(np.minimum(1.0, np.abs(np.sum(u * v, -1)))))
+
+    fn = jax.jit(jax.vmap(origin))
+    # Four inverse-iteration steps: converged noise-free; with 0.5 px (N = 40) within
+    # 0.3 deg of the converged eigenvector (measured), far below the M(R0) origin's error.
+    for sc, tolerance_deg in ((clean_scenes, 1e-4), (scenes, 0.5)):
+        fa, fb = _bearings(sc)
+        A = np.asarray(f2f.epipolar_moment(fa, fb, np.ones((B, N)))) / N
+        R0 = perturb_rotation(sc.R_a_b, 10.0, np.random.default_rng(5))
+        t = np.asarray(fn(jnp.asarray(A), jnp.asarray(R0)))
+        np.testing.assert_allclose(np.linalg.norm(t, axis=-1), 1.0, atol=1e-12)
+        reference = np.stack([np.linalg.svd(np.linalg.eigh(a)[1][:, 0].reshape(3, 3))[0][:, 2] for a in A])
+        assert np.all(angle_deg(t, reference) < tolerance_deg), angle_deg(t, reference)
+        if sc is clean_scenes:
+            truth = sc.t_a_b / np.linalg.norm(sc.t_a_b, axis=-1, keepdims=True)
+            assert np.all(angle_deg(t, truth) < tolerance_deg), angle_deg(t, truth)
+
+
 def test_noise_free_recovers_pose_exactly(clean_scenes):
     fa, fb = _bearings(clean_scenes)
     R0 = perturb_rotation(clean_scenes.R_a_b, 8.0, np.random.default_rng(3))

@@ -499,15 +499,16 @@ def _epipolar_translation(L, E_start, fallback):
     matrix at the start rotation; in a degenerate scene, e.g. a pure rotation
     with its 3-dimensional null space, the iteration stays near it). ``t`` is
     the left null vector of that ``E`` (``E^T t = 0``): the largest cross
-    product of two of its rows. Falls back to ``fallback`` if the result is
+    product of two of its columns. Falls back to ``fallback`` if the result is
     not finite or ``E`` has rank < 2. Unit (3,), sign arbitrary.
     """
     x = E_start.reshape(9)
     for _ in range(EPIPOLAR_ITERATIONS):
         x = jax.scipy.linalg.cho_solve((L, True), x)
         x = x / jnp.linalg.norm(x)
-    E = x.reshape(3, 3)
-    crosses = jnp.stack([jnp.cross(E[0], E[1]), jnp.cross(E[1], E[2]), jnp.cross(E[2], E[0])])
+    # Columns of E = [t]_x R are orthogonal to t (the rows to R^T t).
+    Et = x.reshape(3, 3).T
+    crosses = jnp.stack([jnp.cross(Et[0], Et[1]), jnp.cross(Et[1], Et[2]), jnp.cross(Et[2], Et[0])])
     norms2 = jnp.sum(crosses * crosses, -1)
     k = jnp.argmax(norms2)
     n2 = norms2[k]
@@ -529,8 +530,9 @@ def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol, plain=False)
     far from the truth (median 56, up to 90 degrees; N = 200, 1 px) and LM
     then ends in a local minimum of ``lambda_min(M(R))`` (about 1.5% of such
     solves, with the two smallest eigenvalues nearly equal there), while the
-    linear solution's translation does not depend on the start (median 3-4,
-    max ~15 degrees) and needs fewer steps. The robust rounds keep ``M(R0)``
+    linear solution's translation does not depend on the start and is close
+    to the truth (N = 200, 1 px, three 256-scene sets: median 1.0, max 4.7
+    degrees off) and LM needs fewer steps. The robust rounds keep ``M(R0)``
     (they start from the previous round's solution), and so does
     ``adjoint="unrolled"``: a truncated solve there is meant to depend on (and
     pass gradients to) the start, and with the start-independent origin three
