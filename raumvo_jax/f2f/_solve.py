@@ -21,8 +21,10 @@ data, fewer than 9 matches, all weights zero).
 
 Parametrisation (5 unknowns, no gauge freedom): ``R = R_0 exp(delta)``,
 ``t = exp_{t_0}(B dt)`` (the sphere's exponential map) with ``t_0`` the
-smallest eigenvector of ``M(R_0)`` and ``B`` (3x2) an orthonormal basis of its
-tangent plane. ``t`` and
+translation of the linear (8-point) essential matrix, found by inverse
+iteration with the Cholesky factor from the best essential matrix at ``R_0``
+(the robust rounds and ``adjoint="unrolled"``: the smallest eigenvector of
+``M(R_0)``), and ``B`` (3x2) an orthonormal basis of its tangent plane. ``t`` and
 ``-t`` give the same cost; the sign is fixed afterwards by a cheirality vote
 over all matches.
 
@@ -40,7 +42,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import warnings
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import equinox.internal as eqxi
@@ -427,7 +429,16 @@ class _UnrolledAdjoint(optx.AbstractAdjoint):
 
 # The rounding-floor stop (see _LevenbergMarquardt): the step LM proposes
 # next is predicted to lower the loss by less than STALL_FACTOR * eps * loss.
-STALL_FACTOR = 4.0
+# 16 (3x the ~5 eps rounding noise of the loss) rather than 4: with 4 a few pairs
+# still spent up to 5 more steps on the plateau (N = 200, 1 px, float32, start
+# 5 deg, 256 pairs: steps max 9 -> 5, p50 4 both) at the same accuracy
+# (deviation from a tight float64 solve: median 3.1e-4 -> 3.8e-4 deg, max
+# 1.9e-3 -> 2.4e-3 deg, the float32 input-rounding level).
+STALL_FACTOR = 16.0
+# The robust (IRLS) rounds keep the earlier 4: their fixed point after a fixed
+# number of rounds depends on how far each round converges, and the robust modes'
+# measured behaviour (docs/notes/issue-4.md) is kept as it was.
+STALL_FACTOR_ROBUST = 4.0
 
 
 class _LevenbergMarquardt(optx.LevenbergMarquardt):
@@ -448,6 +459,8 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
     floor to far below it).
     """
 
+    stall_factor: ClassVar[float] = STALL_FACTOR
+
     def step(self, fn, y, args, options, state, tags):
         # After super().step, y is the last accepted iterate, state.f_info its
         # residual and Jacobian, and state.y_eval the next proposed point.
@@ -457,17 +470,73 @@ class _LevenbergMarquardt(optx.LevenbergMarquardt):
         jdy = state.f_info.jac.mv(dy)
         predicted = -jnp.sum(f * jdy) - 0.5 * jnp.sum(jdy * jdy)  # = 0.5 (|f|^2 - |f + J dy|^2)
         loss = 0.5 * jnp.sum(f * f)
-        stalled = predicted <= STALL_FACTOR * jnp.finfo(f.dtype).eps * loss
+        stalled = predicted <= self.stall_factor * jnp.finfo(f.dtype).eps * loss
         return y, eqx.tree_at(lambda st: st.terminate, state, state.terminate | stalled), aux
 
 
-def _levenberg_marquardt(rtol, atol):
-    solver = _LevenbergMarquardt(rtol=rtol, atol=atol)
+class _RobustRoundLevenbergMarquardt(_LevenbergMarquardt):
+    """The LM of the robust rounds: the rounding-floor stop at ``STALL_FACTOR_ROBUST``."""
+
+    stall_factor: ClassVar[float] = STALL_FACTOR_ROBUST
+
+
+def _levenberg_marquardt(rtol, atol, robust_round=False):
+    solver = (_RobustRoundLevenbergMarquardt if robust_round else _LevenbergMarquardt)(rtol=rtol, atol=atol)
     return eqx.tree_at(lambda sv: sv.search, solver, _TrustRegion())
 
 
-def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol):
+# Inverse-iteration steps of the epipolar translation origin (see _epipolar_translation).
+EPIPOLAR_ITERATIONS = 4
+
+
+def _epipolar_translation(L, E_start, fallback):
+    """Translation direction of the linear (8-point) essential matrix, near ``E_start``.
+
+    The unit ``vec(E)`` minimising ``vec(E)^T A vec(E)`` without the
+    constraint ``E = [t]_x R`` is the smallest eigenvector of ``A``; it is
+    approached by ``EPIPOLAR_ITERATIONS`` steps of inverse iteration with the
+    Cholesky factor ``L`` of ``A + mu I`` from ``E_start`` (the best essential
+    matrix at the start rotation; in a degenerate scene, e.g. a pure rotation
+    with its 3-dimensional null space, the iteration stays near it). ``t`` is
+    the left null vector of that ``E`` (``E^T t = 0``): the largest cross
+    product of two of its columns. Falls back to ``fallback`` if the result is
+    not finite or ``E`` has rank < 2. Unit (3,), sign arbitrary.
+    """
+    x = E_start.reshape(9)
+    for _ in range(EPIPOLAR_ITERATIONS):
+        x = jax.scipy.linalg.cho_solve((L, True), x)
+        x = x / jnp.linalg.norm(x)
+    # Columns of E = [t]_x R are orthogonal to t (the rows to R^T t).
+    Et = x.reshape(3, 3).T
+    crosses = jnp.stack([jnp.cross(Et[0], Et[1]), jnp.cross(Et[1], Et[2]), jnp.cross(Et[2], Et[0])])
+    norms2 = jnp.sum(crosses * crosses, -1)
+    k = jnp.argmax(norms2)
+    n2 = norms2[k]
+    usable = jnp.isfinite(n2) & (n2 > jnp.finfo(x.dtype).tiny / jnp.finfo(x.dtype).eps)
+    t = crosses[k] / jnp.sqrt(jnp.where(usable, n2, jnp.ones_like(n2)))
+    return jnp.where(usable, t, fallback)
+
+
+def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol, plain=False):
     """One LM solve on the compact residuals from chart origin R0. Returns (R, t, ok, steps).
+
+    ``plain``: the plain (not robust) solve, which stops at the rounding floor
+    with ``STALL_FACTOR`` (robust rounds: ``STALL_FACTOR_ROBUST``) and, unless
+    ``adjoint="unrolled"``, takes its translation origin from the linear
+    essential matrix. The translation origin t0 is the smallest eigenvector of ``M(R0)`` (the best
+    t at the start rotation) or, for the plain solve, the translation of
+    the linear essential matrix (:func:`_epipolar_translation`). Why the
+    latter: from a start 10 degrees off, the eigenvector of ``M(R0)`` is often
+    far from the truth (median 56, up to 90 degrees; N = 200, 1 px) and LM
+    then ends in a local minimum of ``lambda_min(M(R))`` (about 1.5% of such
+    solves, with the two smallest eigenvalues nearly equal there), while the
+    linear solution's translation does not depend on the start and is close
+    to the truth (N = 200, 1 px, three 256-scene sets: median 1.0, max 4.7
+    degrees off) and LM needs fewer steps. The robust rounds keep ``M(R0)``
+    (they start from the previous round's solution), and so does
+    ``adjoint="unrolled"``: a truncated solve there is meant to depend on (and
+    pass gradients to) the start, and with the start-independent origin three
+    steps converge so far that this dependence nearly vanishes on some pairs.
 
     The chart set-up (ridge, residual scale, translation origin t0 and its
     basis) does not move a converged solution, so under the implicit adjoint it
@@ -479,6 +548,8 @@ def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol):
     L = _ridged_cholesky(A_normalised, setup)
     M0 = setup(_moment_from_epipolar(A_normalised, R0))
     t0 = jnp.linalg.eigh(M0)[1][:, 0]
+    if plain and adjoint != "unrolled":
+        t0 = _epipolar_translation(setup(L), setup(so3.hat(t0) @ R0), t0)
     basis = _tangent_basis(t0)
     # optimistix's LM starts with damping lambda = 1 (step size 1) and only
     # relaxes it by 3.5x per very well predicted step. Scale the residuals so
@@ -489,7 +560,7 @@ def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol):
     h = setup(jnp.sum(J0 * J0) / 5.0)
     scale = jnp.where(h > 0, 1.0 / jnp.sqrt(LAMBDA_0 * jnp.where(h > 0, h, 1.0)), jnp.ones_like(h))
     L = L * scale
-    solver = _levenberg_marquardt(rtol, atol)
+    solver = _levenberg_marquardt(rtol, atol, robust_round=not plain)
     if adjoint == "unrolled":
         adj = _UnrolledAdjoint()
     else:
@@ -527,7 +598,9 @@ def _solve_pair(fa, fb, w, R_init, *, adjoint, max_steps, robust, rtol, atol, mi
     if robust is None:
         # A is built once (O(81 N)) and reused for the outputs below.
         A_final = epipolar_moment(fa, fb, w)
-        R, t, ok, steps = _lm_solve(normalise(A_final, w), R0, y0, adjoint, max_steps, rtol, atol)
+        R, t, ok, steps = _lm_solve(
+            normalise(A_final, w), R0, y0, adjoint, max_steps, rtol, atol, plain=True
+        )
         w_final = w
     else:
         # Round 0 solves on the consensus inliers (all matches without a
@@ -679,7 +752,7 @@ def solve_f2f(
     gradient; pairs that are not valid get zero gradient through all outputs
     (``stop_gradient``), never NaN. The robust weight factors are constants
     for differentiation (see :class:`Robust`). The chart's translation origin
-    (an eigenvector of ``M(R_init)``) is not differentiated.
+    (see the module docstring) is not differentiated, except under ``"unrolled"``.
     """
     name = "f2f.solve_f2f"
     if adjoint not in ADJOINTS:
