@@ -23,7 +23,6 @@ import os
 import pathlib
 import statistics
 import sys
-import time
 
 sys.path.insert(0, os.fspath(pathlib.Path(__file__).resolve().parents[1]))
 
@@ -32,6 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
 
+from _timing import median_times  # noqa: E402
 from raumvo_jax.nets.conv import conv_forward_onednn, conv_weight_grad_onednn  # noqa: E402
 
 
@@ -60,16 +60,6 @@ def _layers():
     rows.append(("pose decoder 3x3 256", 2, 8, 6, 20, 256, 256, 3, 1, 1))
     rows.append(("pose decoder 1x1 256->6", 1, 8, 6, 20, 256, 6, 1, 1, 0))
     return rows
-
-
-def _time(fn, args, reps):
-    cpu, wall = [], []
-    for _ in range(reps):
-        c, w = time.process_time(), time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        cpu.append(time.process_time() - c)
-        wall.append(time.perf_counter() - w)
-    return statistics.median(cpu), statistics.median(wall)
 
 
 def main() -> int:
@@ -102,7 +92,7 @@ def main() -> int:
         times = {n: [] for n in fns}
         for _ in range(args.rounds):
             for n, (f, a) in fns.items():
-                times[n].append(_time(f, a, args.reps))
+                times[n].append(median_times(f, a, args.reps, warmup=False))  # compiled above
         row = {"layer": name, "uses_per_step": uses, "gflop": gflop, "max_rel_diff": rel_diff,
                "rounds": {n: [list(t) for t in ts] for n, ts in times.items()}}
         for n, ts in times.items():

@@ -13,26 +13,21 @@ Ends with one JSON line.
 import argparse
 import functools
 import json
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _timing import median_times
 from raumvo_jax import f2f
 from raumvo_jax.f2f.synthetic import make_two_view_scenes, perturb_rotation
 from raumvo_jax.geometry import camera
 
 
 def _time(fn, args, repeats, batch):
-    jax.block_until_ready(fn(*args))
-    walls, cpus = [], []
-    for _ in range(repeats):
-        c, t = time.process_time(), time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        walls.append(time.perf_counter() - t)
-        cpus.append(time.process_time() - c)
-    return 1e6 * float(np.median(walls)) / batch, 1e6 * float(np.median(cpus)) / batch
+    """(wall, CPU) microseconds per pair, medians of ``repeats`` warmed calls."""
+    cpu, wall = median_times(fn, args, repeats)
+    return 1e6 * wall / batch, 1e6 * cpu / batch
 
 
 def main(argv=None):
