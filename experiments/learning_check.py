@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     from raumvo_jax import odometry
     from raumvo_jax._atomic import atomic_write_text
     from raumvo_jax.data import open_kitti_sequence, split_names
-    from raumvo_jax.eval import evaluate_sequence
+    from raumvo_jax.eval import average_metrics, evaluate_sequence
     from raumvo_jax.features.cache import load_match_cache
     from raumvo_jax.geometry import se3
     from raumvo_jax.train import load_model
@@ -49,9 +49,12 @@ def main(argv=None) -> int:
         if os.path.isfile(path):
             caches[seq.name] = load_match_cache(path)
 
-    def summary(per_seq):  # a mean is None where a sequence has none (shorter than KITTI's 100 m segments)
-        values = {k: [v[k] for v in per_seq.values()] for k in ("t_err", "r_err", "ate")}
-        return {"sequences": per_seq, **{k: None if None in v else float(np.mean(v)) for k, v in values.items()}}
+    def scores(seq, T_w_cam):  # the sequence's KITTI metrics without the per-length table
+        m = evaluate_sequence(seq.poses, T_w_cam, align="7dof")
+        return {k: v for k, v in m.items() if k != "per_length"}
+
+    def summary(per_seq):  # the paper's plain means (None where a sequence has none)
+        return {**average_metrics(per_seq, list(per_seq)), "sequences": per_seq}
 
     results = {}
     # constant velocity: unit forward motion, no rotation (the scale is fitted by the 7-DoF alignment)
@@ -60,8 +63,7 @@ def main(argv=None) -> int:
         n = seq.num_frames
         T_rel = np.broadcast_to(np.eye(4), (n - 1, 4, 4)).copy()
         T_rel[:, 2, 3] = 1.0
-        m = evaluate_sequence(seq.poses, se3.accumulate(T_rel), align="7dof")
-        per_seq[seq.name] = {k: m[k] for k in ("t_err", "r_err", "ate")}
+        per_seq[seq.name] = scores(seq, se3.accumulate(T_rel))
     results["constant_velocity"] = summary(per_seq)
     # the odometry of `raumvo odometry`, with the settings the run trained with
     for which, label, mode in (("simple_mono_vo", "simple_mono_vo", "pose_net"), ("raumvo", "raumvo_network", "pose_net"),
@@ -75,8 +77,7 @@ def main(argv=None) -> int:
             changes = {} if args.f2f_robust is None else {"f2f_robust": args.f2f_robust}
             settings = odometry.OdometrySettings.from_training_config(model.config, mode=seq_mode, **changes)
             result = odometry.run_sequence(seq, model, settings, match_cache=caches.get(seq.name), progress=False)
-            m = evaluate_sequence(seq.poses, result.T_w_cam, align="7dof")
-            per_seq[seq.name] = {k: m[k] for k in ("t_err", "r_err", "ate")}
+            per_seq[seq.name] = scores(seq, result.T_w_cam)
             if mode == "raumvo":
                 used.append(result.diagnostics.rotation_source == "f2f")
         results[label] = {**summary(per_seq), "epoch": model.meta.get("epoch"),

@@ -219,7 +219,8 @@ def test_epoch_evaluation_is_the_odometry_of_the_cli_with_the_runs_settings(full
     seq = open_kitti_sequence(world, "00")
     n = config["eval"]["max_frames"]  # the loop evaluates the first n frames
     got = evaluate_odometry(model, _EvalFrames([seq], model.image_size, n), config, {"00": cache}, use_f2f=True)
-    assert set(got["network"]) == {"sequences", "t_err", "r_err", "ate", "f2f_success"}
+    assert set(got["network"]) == set(got) - {"network"}  # the same scores, for the network alone
+    assert {"sequences", "t_err", "r_err", "ate", "f2f_success"} <= set(got)
 
     for mode, expected in (("raumvo", got), ("pose_net", got["network"])):
         settings = odometry.OdometrySettings.from_training_config(config, mode=mode)

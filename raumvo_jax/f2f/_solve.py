@@ -520,13 +520,11 @@ def _epipolar_translation(L, E_start, fallback):
 def _lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol, plain=False):
     """One LM solve on the compact residuals from chart origin R0. Returns (R, t, ok, steps).
 
-    ``plain``: the plain (not robust) solve, which stops at the rounding floor
+    ``plain``: the plain (not robust) solve. It stops at the rounding floor
     with ``STALL_FACTOR`` (robust rounds: ``STALL_FACTOR_ROBUST``) and, unless
-    ``adjoint="unrolled"``, takes its translation origin from the linear
-    essential matrix. The translation origin t0 is the smallest eigenvector of ``M(R0)`` (the best
-    t at the start rotation) or, for the plain solve, the translation of
-    the linear essential matrix (:func:`_epipolar_translation`). Why the
-    latter: from a start 10 degrees off, the eigenvector of ``M(R0)`` is often
+    ``adjoint="unrolled"``, takes the translation origin t0 from the linear
+    essential matrix (:func:`_epipolar_translation`); otherwise t0 is the
+    smallest eigenvector of ``M(R0)`` (the best t at the start rotation). Why: from a start 10 degrees off, the eigenvector of ``M(R0)`` is often
     far from the truth (median 56, up to 90 degrees; N = 200, 1 px) and LM
     then ends in a local minimum of ``lambda_min(M(R))`` (about 1.5% of such
     solves, with the two smallest eigenvalues nearly equal there), while the

@@ -25,7 +25,6 @@ import pathlib
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from raumvo_jax._atomic import atomic_write_text
@@ -112,7 +111,7 @@ def evaluate_odometry(model, eval_frames: _EvalFrames, config: dict, caches=None
     network pass.
     """
     from raumvo_jax import odometry
-    from raumvo_jax.eval import evaluate_sequence
+    from raumvo_jax.eval import average_metrics, evaluate_sequence
     from raumvo_jax.geometry import camera, se3
 
     size = tuple(int(v) for v in model.image_size)
@@ -142,11 +141,9 @@ def evaluate_odometry(model, eval_frames: _EvalFrames, config: dict, caches=None
             network[seq.name] = scores(seq, odometry.chain(se3.from_pose_vector(result.pose_vectors)), n)
             from_f2f.append(result.diagnostics.rotation_source == "f2f")
 
-    def summary(by_sequence):
-        def mean(key):
-            values = [m.get(key) for m in by_sequence.values()]
-            return None if not values or any(v is None for v in values) else float(np.mean(values))
-        return {"sequences": by_sequence, "t_err": mean("t_err"), "r_err": mean("r_err"), "ate": mean("ate")}
+    def summary(by_sequence):  # the paper's plain means (None where a sequence has none)
+        means = average_metrics(by_sequence, list(by_sequence)) or dict.fromkeys(("t_err", "r_err", "ate"))
+        return {**means, "sequences": by_sequence}
 
     out = {**summary(per_sequence), "f2f_success": float(np.mean(np.concatenate(from_f2f))) if from_f2f else None}
     if use_f2f:

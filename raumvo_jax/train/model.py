@@ -69,9 +69,8 @@ def _predict_functions(config: dict):
 
 
 def _make_predict_functions(config: dict):
-    # XLA's convolutions whatever the run trained with (the same values to float32 rounding),
-    # so that a run trained with conv_backend="onednn" loads where oneDNN is not installed.
-    depth_net, pose_net = make_models({**config["model"], "conv_backend": "xla"})
+    # a run trained with conv_backend="onednn" loads where oneDNN is not installed
+    depth_net, pose_net = make_models(config["model"], xla_convolutions=True)
     min_depth = float(config["model"]["min_depth"])
     max_depth = float(config["model"]["max_depth"])
 

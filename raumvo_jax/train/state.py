@@ -60,10 +60,15 @@ def conv_backend(model_config: dict) -> str:
     return name
 
 
-def make_models(model_config: dict):
-    """``(DepthNet, PoseNet)`` modules for a config's ``model`` section."""
+def make_models(model_config: dict, *, xla_convolutions: bool = False):
+    """``(DepthNet, PoseNet)`` modules for a config's ``model`` section.
+
+    ``xla_convolutions``: XLA's convolutions whatever ``model.conv_backend`` says. The backend
+    changes no parameter and no value beyond float32 rounding, so shapes and inference of a run
+    trained with "onednn" need no oneDNN.
+    """
     dtype = compute_dtype(model_config)
-    backend = conv_backend(model_config)
+    backend = "xla" if xla_convolutions else conv_backend(model_config)
     sizes = tuple(model_config.get("encoder_blocks", (2, 2, 2, 2)))
     divisor = int(model_config.get("width_divisor", 1))
     return (DepthNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor, conv_backend=backend),
@@ -140,8 +145,7 @@ def abstract_train_state(config: dict) -> TrainState:
     The restore target of a checkpoint (:func:`raumvo_jax.train.checkpoint.restore_checkpoint`).
     """
     width, height = config["data"]["image_size"]
-    # Shapes only: the convolution backend changes no parameter, so XLA's (always available).
-    depth_net, pose_net = make_models({**config["model"], "conv_backend": "xla"})
+    depth_net, pose_net = make_models(config["model"], xla_convolutions=True)  # shapes only
     dummy = jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32)
     key = jax.random.key(0)
     depth_vars = jax.eval_shape(lambda x: depth_net.init(key, x, train=False), dummy)
