@@ -107,6 +107,53 @@ def test_max_pool_matches_flax_reduce_window(shape):
     np.testing.assert_allclose(float(jnp.sum(dx)), float(np.prod(y.shape)), rtol=1e-6)
 
 
+def _max_pool_reference(x):
+    """float64 numpy: 3x3 / stride 2 / pad 1 max-pool and the flat index of each window's first maximum."""
+    b, h, w, c = x.shape
+    ho, wo = (h + 1) // 2, (w + 1) // 2
+    out = np.full((b, ho, wo, c), -np.inf)
+    arg = np.zeros((b, ho, wo, c), np.int64)
+    for i in range(ho):
+        for j in range(wo):
+            for di in range(3):
+                for dj in range(3):
+                    r, s = 2 * i + di - 1, 2 * j + dj - 1
+                    if 0 <= r < h and 0 <= s < w:
+                        take = x[:, r, s] > out[:, i, j]  # strict: the first of tied maxima keeps it
+                        out[:, i, j] = np.where(take, x[:, r, s], out[:, i, j])
+                        arg[:, i, j] = np.where(take, r * w + s, arg[:, i, j])
+    return out, arg
+
+
+@pytest.mark.parametrize("shape", [(2, 8, 12, 3), (1, 9, 7, 2)])
+def test_max_pool_ties_go_to_the_first_maximum(shape):
+    rng = np.random.default_rng(1)
+    x = rng.integers(0, 3, shape).astype(np.float64)  # many tied maxima
+    g = rng.standard_normal((shape[0], (shape[1] + 1) // 2, (shape[2] + 1) // 2, shape[3]))
+    y, vjp = jax.vjp(max_pool_3x3_stride2, jnp.asarray(x))
+    out, arg = _max_pool_reference(x)
+    np.testing.assert_array_equal(np.asarray(y), out)
+    expected = np.zeros((shape[0], shape[1] * shape[2], shape[3]))
+    for bi in range(shape[0]):
+        for ch in range(shape[3]):
+            np.add.at(expected[bi, :, ch], arg[bi, ..., ch].ravel(), g[bi, ..., ch].ravel())
+    np.testing.assert_allclose(np.asarray(vjp(jnp.asarray(g))[0]), expected.reshape(shape), rtol=1e-12, atol=1e-12)
+    # forward mode is the same linear map: <jvp(t), g> == <t, vjp(g)>
+    t = rng.standard_normal(shape)
+    _, y_dot = jax.jvp(max_pool_3x3_stride2, (jnp.asarray(x),), (jnp.asarray(t),))
+    np.testing.assert_allclose(float(jnp.vdot(y_dot, g)), float(np.vdot(t, expected.reshape(shape))), rtol=1e-12)
+
+
+def test_max_pool_gradients_and_nan():
+    from jax.test_util import check_grads
+
+    x = jnp.asarray(np.random.default_rng(2).standard_normal((2, 7, 9, 3)))  # float64, tie-free
+    check_grads(max_pool_3x3_stride2, (x,), order=1, modes=["fwd", "rev"], eps=1e-6)
+    check_grads(jax.jit(jax.vmap(max_pool_3x3_stride2)), (x[None],), order=1, modes=["rev"], eps=1e-6)
+    y = max_pool_3x3_stride2(x.at[0, 3, 4, 1].set(jnp.nan))
+    assert bool(jnp.isnan(y[0, 1:3, 2, 1]).all()) and int(jnp.isnan(y).sum()) == 2  # a NaN is not hidden
+
+
 def test_bad_inputs_name_the_argument():
     x = jnp.zeros((1, 64, 96, 3), jnp.float32)
     with pytest.raises(ValueError, match="multiples of 32"):

@@ -20,8 +20,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
-from jax import lax
 
 from raumvo_jax.nets.conv import conv_general_dilated_for
 
@@ -39,26 +39,69 @@ def normalize_input(images):
     return (images - _MEAN) / _STD
 
 
+# The nine taps (row, column) of a 3x3 window, in torchvision's scan order: a tie goes to the first.
+_POOL_TAPS = tuple((di, dj) for di in range(3) for dj in range(3))
+
+
+def _pool_planes(x, fill):
+    """``x`` (B, H, W, C) padded by 1 (and to an even size) with ``fill``, as (B, Ho+1, 2, Wo+1, 2, C).
+
+    Element [b, r, a, s, c2, ch] is padded[b, 2r + a, 2s + c2, ch]: the stride-2 windows' taps become
+    plain shifted slices of four parity planes, whose transposes are pads (no strided scatter).
+    """
+    b, h, w, c = x.shape
+    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+    padded = jnp.pad(x, ((0, 0), (1, 2 * ho + 1 - h), (1, 2 * wo + 1 - w), (0, 0)), constant_values=fill)
+    return padded.reshape(b, ho + 1, 2, wo + 1, 2, c), ho, wo
+
+
+def _pool_tap(planes, di, dj, ho, wo):
+    """Tap (di, dj) of every window: (B, Ho, Wo, C), padded[b, 2i + di, 2j + dj, ch]."""
+    r0, a = divmod(di, 2)
+    s0, c2 = divmod(dj, 2)
+    return planes[:, r0:r0 + ho, a, s0:s0 + wo, c2, :]
+
+
+def _max_and_tap(x):
+    """Window maxima (B, Ho, Wo, C) and the int8 index (0-8, ``_POOL_TAPS``) of the tap that holds each."""
+    planes, ho, wo = _pool_planes(x, -jnp.inf)
+    out, index = None, None
+    for k, (di, dj) in enumerate(_POOL_TAPS):
+        view = _pool_tap(planes, di, dj, ho, wo)
+        if out is None:
+            out, index = view, jnp.zeros(view.shape, jnp.int8)
+        else:
+            take = (view > out) | jnp.isnan(view)  # torch's rule: a NaN wins, so it reaches the loss
+            out = jnp.where(take, view, out)
+            index = jnp.where(take, jnp.int8(k), index)
+    return out, index
+
+
+@jax.custom_jvp
 def max_pool_3x3_stride2(x):
     """torchvision's stem max-pool (3x3, stride 2, padding 1): (B, H, W, C) -> (B, ceil(H/2), ceil(W/2), C).
 
-    The maximum of the nine strided views of the -inf padded input: the same values as
-    ``nn.max_pool(x, (3, 3), (2, 2), ((1, 1), (1, 1)))``, but its gradient is elementwise
-    selects that XLA fuses, where reduce_window's select-and-scatter became a window reduction
-    over four s32 index arrays on CPU (fwd + bwd at (8, 96, 320, 64): 0.43 s -> 0.12-0.15 s,
-    one core). Tied maxima split a window's gradient between them (``lax.max``'s rule, half
-    to each side of a tie; the total is kept) instead of the first one taking it all; after
-    the stem's ReLU the ties are zeros, whose gradient the ReLU discards either way.
+    Values equal ``nn.max_pool(x, (3, 3), (2, 2), ((1, 1), (1, 1)))`` (padding is -inf). The
+    derivative (forward and reverse mode) goes, per window, to the one tap that holds its
+    maximum, the first in row-major order when several tie (torch's rule; a NaN counts as the
+    maximum and propagates). Why not reduce_window or a chain of ``jnp.maximum``: on XLA CPU
+    their gradients cost 0.43 s (select-and-scatter over s32 index arrays) and 0.95 s (the
+    max chain's selects, recomputed per input element) for fwd + bwd at (8, 96, 320, 64), one
+    core; this rule on four parity planes costs 0.15 s (docs/notes/issue-7.md, session 4).
     """
-    b, h, w, c = x.shape
-    padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
-    ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
-    out = None
-    for i in range(3):
-        for j in range(3):
-            view = lax.slice(padded, (0, i, j, 0), (b, i + 2 * ho - 1, j + 2 * wo - 1, c), (1, 2, 2, 1))
-            out = view if out is None else jnp.maximum(out, view)
-    return out
+    return _max_and_tap(x)[0]
+
+
+@max_pool_3x3_stride2.defjvp
+def _max_pool_3x3_stride2_jvp(primals, tangents):
+    (x,), (x_dot,) = primals, tangents
+    out, index = _max_and_tap(x)
+    planes, ho, wo = _pool_planes(x_dot, 0.0)
+    out_dot = None
+    for k, (di, dj) in enumerate(_POOL_TAPS):
+        term = jnp.where(index == k, _pool_tap(planes, di, dj, ho, wo), jnp.zeros((), x_dot.dtype))
+        out_dot = term if out_dot is None else out_dot + term
+    return out, out_dot
 
 
 def _batch_norm(train: bool, name: str, dtype: Any):
