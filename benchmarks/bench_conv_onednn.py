@@ -1,9 +1,10 @@
-"""The networks' convolutions, forward and kernel gradient: XLA's against oneDNN's custom calls (raumvo_jax.nets.conv).
+"""The networks' convolutions, forward and both gradients: XLA's against oneDNN's custom calls (raumvo_jax.nets.conv).
 
 For each convolution shape of the 640x192 training step (ResNet18 encoders at batch 8 = the
 pose network's 2B pairs, the depth decoder at batch 4), times the forward convolution by XLA
-(``lax.conv_general_dilated``) and by oneDNN (``conv_forward_onednn``), and d/d kernel by XLA
-(``jax.vjp``) and by oneDNN (``conv_weight_grad_onednn``), all jitted, alternating A B A B
+(``lax.conv_general_dilated``) and by oneDNN (``conv_forward_onednn``), d/d kernel by XLA
+(``jax.vjp``) and by oneDNN (``conv_weight_grad_onednn``), and d/d input by XLA (``jax.vjp``) and
+by oneDNN (``conv_input_grad_onednn``; not for the stems, whose input is the images), all jitted, alternating A B A B
 for ``--rounds`` rounds of ``--reps`` calls; the table gives the median CPU time
 (``process_time``), GFLOP/s (2 x multiply-adds / CPU time) and the ratios, and checks both
 results against each other (the JSON line also has wall times). Prints a table and one JSON line.
@@ -32,7 +33,7 @@ import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
 
 from _timing import median_times  # noqa: E402
-from raumvo_jax.nets.conv import conv_forward_onednn, conv_weight_grad_onednn  # noqa: E402
+from raumvo_jax.nets.conv import conv_forward_onednn, conv_input_grad_onednn, conv_weight_grad_onednn  # noqa: E402
 
 
 
@@ -85,9 +86,14 @@ def main() -> int:
             "dw_xla": (jax.jit(lambda x, dy: jax.vjp(lambda kk: conv(x, kk), kernel)[1](dy)[0]), (x, dy)),
             "dw_onednn": (jax.jit(lambda x, dy: conv_weight_grad_onednn(x, dy, (k, k), (s, s), padding)), (x, dy)),
         }
+        if "stem" not in name:  # the images need no gradient
+            fns["dx_xla"] = (jax.jit(lambda kk, dy: jax.vjp(lambda xx: conv(xx, kk), x)[1](dy)[0]), (kernel, dy))
+            fns["dx_onednn"] = (jax.jit(lambda kk, dy: conv_input_grad_onednn(dy, kk, x.shape, (s, s), padding)),
+                                (kernel, dy))
+        parts = [part for part in ("fwd", "dw", "dx") if f"{part}_xla" in fns]
         values = {n: np.asarray(f(*a)) for n, (f, a) in fns.items()}  # compiles all four
         rel_diff = {part: float(np.abs(values[f"{part}_xla"] - values[f"{part}_onednn"]).max()
-                                / np.abs(values[f"{part}_xla"]).max()) for part in ("fwd", "dw")}
+                                / np.abs(values[f"{part}_xla"]).max()) for part in parts}
         gflop = 2.0 * b * out_shape[1] * out_shape[2] * k * k * ci * co / 1e9
         times = {n: [] for n in fns}
         for _ in range(args.rounds):
@@ -100,17 +106,18 @@ def main() -> int:
             row[f"{n}_wall_s"] = statistics.median(t[1] for t in ts)
         rows.append(row)
         cells = []
-        for part in ("fwd", "dw"):
+        for part in parts:
             xla_s, onednn_s = row[f"{part}_xla_cpu_s"], row[f"{part}_onednn_cpu_s"]
             cells.append(f"{part} xla {xla_s:.3f} s ({gflop / xla_s:5.1f}/s) onednn {onednn_s:.3f} s "
                          f"({gflop / onednn_s:5.1f}/s) x{xla_s / onednn_s:.2f}")
-        print(f"{name:<36} x{uses} {gflop:6.2f} GFLOP  {'  '.join(cells)}  max rel diff fwd {rel_diff['fwd']:.1e} "
-              f"dw {rel_diff['dw']:.1e}", flush=True)
-    sums = {n: sum(r["uses_per_step"] * r[f"{n}_cpu_s"] for r in rows)
-            for n in ("fwd_xla", "fwd_onednn", "dw_xla", "dw_onednn")}
+        diffs = " ".join(f"{part} {d:.1e}" for part, d in rel_diff.items())
+        print(f"{name:<36} x{uses} {gflop:6.2f} GFLOP  {'  '.join(cells)}  max rel diff {diffs}", flush=True)
+    sums = {n: sum(r["uses_per_step"] * r.get(f"{n}_cpu_s", 0.0) for r in rows)
+            for n in ("fwd_xla", "fwd_onednn", "dw_xla", "dw_onednn", "dx_xla", "dx_onednn")}
     print(f"per training step (each row times its uses), CPU s: forward xla {sums['fwd_xla']:.3f}, onednn "
           f"{sums['fwd_onednn']:.3f} (x{sums['fwd_xla'] / sums['fwd_onednn']:.2f}); kernel gradient xla "
-          f"{sums['dw_xla']:.3f}, onednn {sums['dw_onednn']:.3f} (x{sums['dw_xla'] / sums['dw_onednn']:.2f}); "
+          f"{sums['dw_xla']:.3f}, onednn {sums['dw_onednn']:.3f} (x{sums['dw_xla'] / sums['dw_onednn']:.2f}); input "
+          f"gradient xla {sums['dx_xla']:.3f}, onednn {sums['dx_onednn']:.3f} (x{sums['dx_xla'] / sums['dx_onednn']:.2f}); "
           f"load average {os.getloadavg()[0]:.1f}, affinity {sorted(os.sched_getaffinity(0))}, "
           f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}")
     print(json.dumps({"benchmark": "conv_onednn", "layers": rows, "sums_cpu_s": sums, "loadavg_1min": os.getloadavg()[0],

@@ -1,4 +1,4 @@
-"""The oneDNN convolution (raumvo_jax.nets.conv): forward and kernel gradient against XLA's and float64 references."""
+"""The oneDNN convolution (raumvo_jax.nets.conv): forward and both gradients against XLA's and float64 references."""
 
 import functools
 import importlib.metadata
@@ -16,7 +16,7 @@ from raumvo_jax.nets.depth import Conv3x3Reflect
 from raumvo_jax.nets.pose import PoseDecoder
 from raumvo_jax.nets.resnet import BasicBlock
 from raumvo_jax.nets.conv import (OneDNNUnavailable, check_conv_backend, conv_forward_onednn, conv_general_dilated_for,
-                                  conv_general_dilated_onednn, conv_weight_grad_onednn)
+                                  conv_general_dilated_onednn, conv_input_grad_onednn, conv_weight_grad_onednn)
 from raumvo_jax.train.state import conv_backend, host_init, make_models
 
 NHWC = ("NHWC", "HWIO", "NHWC")
@@ -29,7 +29,7 @@ def onednn():
         _onednn.register()
     except OneDNNUnavailable as exc:
         pytest.skip(f"oneDNN custom calls unavailable: {exc}")
-    return (_onednn.FORWARD_TARGET, _onednn.WEIGHT_GRAD_TARGET)
+    return (_onednn.FORWARD_TARGET, _onednn.WEIGHT_GRAD_TARGET, _onednn.INPUT_GRAD_TARGET)
 
 
 def _forward_reference(x, k, strides, padding):
@@ -59,6 +59,20 @@ def _weight_grad_reference(x, dy, kernel_size, strides, padding):
     return dw
 
 
+def _input_grad_reference(dy, k, input_shape, strides, padding):
+    """dx[n, h, w, ci] = sum over (i, j, kh, kw) with h + top = i*sh + kh, w + left = j*sw + kw of dy k, float64."""
+    dy, k = np.asarray(dy, np.float64), np.asarray(k, np.float64)
+    n, h, w, ci = input_shape
+    (pt, pb), (pl, pr) = padding
+    (sh, sw), (kh_size, kw_size) = strides, k.shape[:2]
+    _, ho, wo, _ = dy.shape
+    dx = np.zeros((n, h + pt + pb, w + pl + pr, ci))
+    for kh in range(kh_size):
+        for kw in range(kw_size):
+            dx[:, kh:kh + sh * (ho - 1) + 1:sh, kw:kw + sw * (wo - 1) + 1:sw, :] += np.einsum("nijf,cf->nijc", dy, k[kh, kw])
+    return dx[:, pt:pt + h, pl:pl + w, :]
+
+
 CASES = [  # (batch, H, W, Ci, Co), kernel, strides, padding
     ((2, 9, 11, 3, 5), (1, 1), (1, 1), ((0, 0), (0, 0))),
     ((3, 10, 12, 4, 6), (1, 1), (2, 2), ((0, 0), (0, 0))),          # ResNet's 1x1 stride-2 shortcut
@@ -71,7 +85,7 @@ CASES = [  # (batch, H, W, Ci, Co), kernel, strides, padding
 
 
 @pytest.mark.parametrize("shape, kernel, strides, padding", CASES)
-def test_forward_and_weight_grad_match_float64_references_and_xla(onednn, shape, kernel, strides, padding):
+def test_forward_and_gradients_match_float64_references_and_xla(onednn, shape, kernel, strides, padding):
     n, h, w, ci, co = shape
     rng = np.random.default_rng(sum(shape))
     x = jnp.asarray(rng.standard_normal((n, h, w, ci)), jnp.float32)
@@ -92,11 +106,19 @@ def test_forward_and_weight_grad_match_float64_references_and_xla(onednn, shape,
     assert direct.dtype == jnp.float32 and direct.shape == (*kernel, ci, co)
     np.testing.assert_allclose(np.asarray(direct), reference, rtol=1e-5, atol=1e-6 * scale)
 
+    dx_reference = _input_grad_reference(dy, k, x.shape, strides, padding)
+    dx_scale = np.abs(dx_reference).max()
+    dx_direct = jax.jit(lambda dy, k: conv_input_grad_onednn(dy, k, x.shape, strides, padding))(dy, k)
+    assert dx_direct.dtype == jnp.float32 and dx_direct.shape == x.shape
+    np.testing.assert_allclose(np.asarray(dx_direct), dx_reference, rtol=1e-5, atol=1e-6 * dx_scale)
+
     y_onednn, onednn_vjp = jax.vjp(conv(conv_general_dilated_onednn), x, k)
     dx, dk = jax.jit(onednn_vjp)(dy)
     xla_dx, xla_dk = xla_vjp(dy)
     np.testing.assert_array_equal(np.asarray(y_onednn), np.asarray(y_direct))
-    np.testing.assert_allclose(np.asarray(dx), np.asarray(xla_dx), rtol=1e-6, atol=1e-6 * np.abs(xla_dx).max())
+    np.testing.assert_array_equal(np.asarray(dx), np.asarray(dx_direct))
+    np.testing.assert_allclose(np.asarray(dx), dx_reference, rtol=1e-5, atol=1e-6 * dx_scale)
+    np.testing.assert_allclose(np.asarray(xla_dx), dx_reference, rtol=1e-5, atol=1e-6 * dx_scale)
     np.testing.assert_allclose(np.asarray(dk), reference, rtol=1e-5, atol=1e-6 * scale)
     np.testing.assert_allclose(np.asarray(xla_dk), reference, rtol=1e-5, atol=1e-6 * scale)
 
@@ -162,7 +184,7 @@ def test_networks_send_every_convolution_through_the_custom_calls(onednn):
         xla = _ffi_targets(jax.make_jaxpr(jax.grad(functools.partial(loss, xla_net)))(*args).jaxpr)
         # DepthNet: stem, 4 blocks of 2, 3 shortcuts, 11 decoder convs; PoseNet: 12 + 4.
         assert num_kernels == (23 if net is depth_net else 16)
-        assert ours == {target: num_kernels for target in onednn}  # a forward and a kernel gradient each
+        assert ours == {target: num_kernels for target in onednn}  # a forward and both gradients each
         assert xla == {}
 
 
@@ -203,12 +225,13 @@ def test_tiny_network_gradient_equal_with_both_backends(onednn):
 def test_other_platforms_use_xla(onednn):
     """Lowered for a GPU, the convolution and its gradients are XLA's, no custom call (no GPU needed)."""
     x, k = jnp.ones((1, 8, 8, 2), jnp.float32), jnp.ones((3, 3, 2, 4), jnp.float32)
-    grad = jax.jit(jax.grad(lambda k: jnp.sum(jnp.sin(conv_general_dilated_onednn(x, k, (1, 1), "SAME",
-                                                                                    dimension_numbers=NHWC)))))
-    text = jax.export.export(grad, platforms=["cuda"])(k).mlir_module()
+    grad = jax.jit(jax.grad(lambda x, k: jnp.sum(jnp.sin(conv_general_dilated_onednn(x, k, (1, 1), "SAME",
+                                                                                       dimension_numbers=NHWC))),
+                            argnums=(0, 1)))
+    text = jax.export.export(grad, platforms=["cuda"])(x, k).mlir_module()
     assert "stablehlo.convolution" in text
     for target in onednn:
-        assert target not in text and target in grad.lower(k).as_text()  # on this CPU, the custom calls
+        assert target not in text and target in grad.lower(x, k).as_text()  # on this CPU, the custom calls
 
 
 def test_backend_names_and_missing_onednn(monkeypatch):

@@ -5,19 +5,19 @@ hand to ``flax.linen.Conv``:
 
 - ``"xla"``: ``jax.lax.conv_general_dilated`` itself (the default; nothing changes).
 - ``"onednn"``: :func:`conv_general_dilated_onednn`, the same convolution with a
-  ``jax.custom_vjp``: on CPU the forward pass and the kernel gradient are oneDNN's
-  convolution primitives through XLA FFI custom calls, the input gradient stays XLA's; on any
-  other platform all three are XLA's (``jax.lax.platform_dependent``), so the same code runs
-  on GPU. Why: on the ResNet18 shapes XLA CPU's kernel gradients run at 13-47 GFLOP/s and
-  its forward convolutions of the depth decoder at 12-54, 1.3-5x and 3-4x slower than
-  oneDNN's (docs/notes/issue-7.md, benchmarks/bench_conv_onednn.py); its input gradients are
-  as fast as oneDNN's. Needs the extra ``raumvo-jax[onednn]`` and a C++ compiler (see
+  ``jax.custom_vjp``: on CPU the forward pass and both gradients are oneDNN's convolution
+  primitives through XLA FFI custom calls; on any other platform all three are XLA's
+  (``jax.lax.platform_dependent``), so the same code runs on GPU. Why: on the ResNet18
+  shapes XLA CPU's kernel gradients run at 13-47 GFLOP/s and its forward convolutions of the
+  depth decoder at 12-54, 1.3-5x and 3-4x slower than oneDNN's; its input gradients are
+  0.8-2.4x slower (docs/notes/issue-7.md, benchmarks/bench_conv_onednn.py). Needs the extra ``raumvo-jax[onednn]`` and a C++ compiler (see
   :mod:`raumvo_jax.nets._onednn`); float32, 2-D NHWC / HWIO / NHWC, no dilation, one
   feature group, non-negative padding. Reverse mode only (``jax.grad`` / ``jax.vjp``; a
   custom_vjp has no forward-mode rule), not differentiable twice. The values equal XLA's to
   float32 rounding (another summation order), not bit for bit.
 
-:func:`conv_forward_onednn` and :func:`conv_weight_grad_onednn` are the custom calls alone.
+:func:`conv_forward_onednn`, :func:`conv_weight_grad_onednn` and :func:`conv_input_grad_onednn` are
+the custom calls alone.
 """
 
 from __future__ import annotations
@@ -29,10 +29,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from raumvo_jax.nets._onednn import FORWARD_TARGET, WEIGHT_GRAD_TARGET, OneDNNUnavailable, register
+from raumvo_jax.nets._onednn import (FORWARD_TARGET, INPUT_GRAD_TARGET, WEIGHT_GRAD_TARGET, OneDNNUnavailable,
+                                     register)
 
 __all__ = ["CONV_BACKENDS", "conv_general_dilated_for", "conv_general_dilated_onednn", "conv_forward_onednn",
-           "conv_weight_grad_onednn", "check_conv_backend", "OneDNNUnavailable"]
+           "conv_weight_grad_onednn", "conv_input_grad_onednn", "check_conv_backend", "OneDNNUnavailable"]
 
 CONV_BACKENDS = ("xla", "onednn")
 _NHWC = ("NHWC", "HWIO", "NHWC")
@@ -93,6 +94,20 @@ def conv_weight_grad_onednn(x, dy, kernel_size, strides, padding):
                                                                                  **_attributes(strides, padding))
 
 
+def conv_input_grad_onednn(dy, w, input_shape, strides, padding):
+    """Input gradient of a 2-D convolution by oneDNN (CPU only).
+
+    dy (N, Ho, Wo, Co) float32 (the gradient of the convolution's output), w (KH, KW, Ci, Co)
+    float32 (HWIO); input_shape (N, H, W, Ci) of the convolution's input; strides, padding as
+    :func:`conv_forward_onednn`. Returns dx (N, H, W, Ci) float32, the gradient of
+    ``sum(dy * conv(x, w))`` with respect to x. Under ``vmap`` the call runs once per element.
+    """
+    register()
+    result = jax.ShapeDtypeStruct(tuple(int(d) for d in input_shape), jnp.float32)
+    return jax.ffi.ffi_call(INPUT_GRAD_TARGET, result, vmap_method="sequential")(dy, w,
+                                                                                **_attributes(strides, padding))
+
+
 def _check_supported(lhs, rhs, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
                      batch_group_count, preferred_element_type):
     name = "conv_general_dilated_onednn"
@@ -119,7 +134,7 @@ def conv_general_dilated_onednn(lhs, rhs, window_strides, padding, lhs_dilation=
 
     lhs (N, H, W, Ci) float32, rhs (KH, KW, Ci, Co) float32 -> (N, Ho, Wo, Co) float32.
     Unsupported arguments raise ValueError at trace time; ``precision`` applies to XLA's
-    convolutions (the input gradient, and everything off CPU).
+    convolutions (everything off CPU).
     """
     _check_supported(lhs, rhs, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count, batch_group_count,
                      preferred_element_type)
@@ -151,15 +166,15 @@ def _conv_fwd(x, w, strides, pads, precision):
 
 def _conv_bwd(strides, pads, precision, residuals, dy):
     x, w = residuals
-    dx = jax.vjp(lambda x_: _xla_conv(x_, w, strides, pads, precision), x)[1](dy)[0]
 
-    def xla_dw(x, dy):
-        return jax.vjp(lambda w_: _xla_conv(x, w_, strides, pads, precision), w)[1](dy)[0]
+    def xla_grads(x, w, dy):
+        return jax.vjp(lambda x_, w_: _xla_conv(x_, w_, strides, pads, precision), x, w)[1](dy)
 
-    def onednn_dw(x, dy):
-        return conv_weight_grad_onednn(x, dy, w.shape[:2], strides, pads)
+    def onednn_grads(x, w, dy):
+        return (conv_input_grad_onednn(dy, w, x.shape, strides, pads),
+                conv_weight_grad_onednn(x, dy, w.shape[:2], strides, pads))
 
-    return dx, lax.platform_dependent(x, dy, cpu=onednn_dw, default=xla_dw)
+    return lax.platform_dependent(x, w, dy, cpu=onednn_grads, default=xla_grads)
 
 
 _conv.defvjp(_conv_fwd, _conv_bwd)

@@ -10,9 +10,9 @@ on (source, compiler and its version, flags, oneDNN and jaxlib header versions, 
 a stale build is never loaded, and the file appears by an atomic rename, so concurrent first
 uses cannot load a half-written library.
 
-``register()`` does all of that once per process and registers the two handlers (forward
-convolution, kernel gradient) with ``jax.ffi.register_ffi_target(..., platform="cpu")`` as
-:data:`FORWARD_TARGET` and :data:`WEIGHT_GRAD_TARGET`; :class:`OneDNNUnavailable` says what is
+``register()`` does all of that once per process and registers the three handlers (forward
+convolution, kernel gradient, input gradient) with ``jax.ffi.register_ffi_target(...,
+platform="cpu")`` as :data:`FORWARD_TARGET`, :data:`WEIGHT_GRAD_TARGET` and :data:`INPUT_GRAD_TARGET`; :class:`OneDNNUnavailable` says what is
 missing. Used by :mod:`raumvo_jax.nets.conv`.
 """
 
@@ -27,10 +27,11 @@ import shutil
 import subprocess
 import threading
 
-__all__ = ["OneDNNUnavailable", "register", "FORWARD_TARGET", "WEIGHT_GRAD_TARGET", "INSTALL_HINT"]
+__all__ = ["OneDNNUnavailable", "register", "FORWARD_TARGET", "WEIGHT_GRAD_TARGET", "INPUT_GRAD_TARGET", "INSTALL_HINT"]
 
 FORWARD_TARGET = "raumvo_onednn_conv_forward"
 WEIGHT_GRAD_TARGET = "raumvo_onednn_conv_weight_grad"
+INPUT_GRAD_TARGET = "raumvo_onednn_conv_input_grad"
 INSTALL_HINT = "pip install 'raumvo-jax[onednn]' (onednn-cpu-gomp and onednn-devel-cpu-gomp; Linux x86-64)"
 _SOURCE = pathlib.Path(__file__).with_name("conv_onednn.cc")
 _LIBRARY_DIST = "onednn-cpu-gomp"
@@ -123,5 +124,7 @@ def register() -> None:
             library = ctypes.CDLL(os.fspath(_build()))
             jax.ffi.register_ffi_target(FORWARD_TARGET, jax.ffi.pycapsule(library.RaumvoConvForward), platform="cpu")
             jax.ffi.register_ffi_target(WEIGHT_GRAD_TARGET, jax.ffi.pycapsule(library.RaumvoConvWeightGrad),
+                                        platform="cpu")
+            jax.ffi.register_ffi_target(INPUT_GRAD_TARGET, jax.ffi.pycapsule(library.RaumvoConvInputGrad),
                                         platform="cpu")
             _registered = True

@@ -1,4 +1,4 @@
-// XLA FFI handlers: a 2-D convolution (float32, NHWC / HWIO) and its kernel gradient through
+// XLA FFI handlers: a 2-D convolution (float32, NHWC / HWIO) and its two gradients through
 // oneDNN's convolution primitives on CPU. Built and loaded by raumvo_jax/nets/_onednn/__init__.py;
 // used by raumvo_jax/nets/conv.py.
 //
@@ -8,8 +8,10 @@
 //
 //   RaumvoConvForward:     y  = conv(x, w)         x (N,H,W,Ci), w (KH,KW,Ci,Co) -> y (N,Ho,Wo,Co)
 //   RaumvoConvWeightGrad:  dw = d/dw <dy, conv>    x, dy (N,Ho,Wo,Co)            -> dw (KH,KW,Ci,Co)
-// The input gradient stays XLA's: oneDNN's backward-data primitive was within -20 % / +30 % of
-// it on these shapes (faster only at stride 2), so not worth a third call.
+//   RaumvoConvInputGrad:   dx = d/dx <dy, conv>    dy, w                         -> dx (N,H,W,Ci)
+// The input gradient: oneDNN's is 1.1-1.2x XLA's on most of these shapes, 2.1-2.4x at stride 2
+// and on the 16-channel decoder layers, 0.8x on one (96 -> 32 at 1/2 scale); a whole step with
+// it is faster (docs/notes/issue-7.md, session 4), and XLA's also transposes every kernel first.
 // Attributes (int64): stride_h, stride_w and the zero padding of x, pad_top, pad_bottom,
 // pad_left, pad_right (>= 0, may be asymmetric). No dilation, one feature group.
 //
@@ -34,7 +36,7 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-enum Kind : int64_t { kForward = 0, kWeightGrad = 1 };
+enum Kind : int64_t { kForward = 0, kWeightGrad = 1, kInputGrad = 2 };
 
 // kind, N, H, W, Ci, Ho, Wo, Co, KH, KW, stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right
 using Key = std::tuple<int64_t, int64_t, int64_t, int64_t, int64_t, int64_t, int64_t, int64_t, int64_t, int64_t,
@@ -78,6 +80,13 @@ std::shared_ptr<const Plan> MakePlan(const Key& key) {
     plan->args = {DNNL_ARG_SRC, DNNL_ARG_WEIGHTS, DNNL_ARG_DST};
     plan->user = {x_user, w_user, y_user};
     plan->internal = {fwd.src_desc(), fwd.weights_desc(), fwd.dst_desc()};
+  } else if (kind == kInputGrad) {
+    const dnnl::convolution_backward_data::primitive_desc pd(e, dnnl::algorithm::convolution_direct, x_any, w_any,
+                                                             y_any, strides, pad_l, pad_r, fwd);
+    plan->primitive = dnnl::convolution_backward_data(pd);
+    plan->args = {DNNL_ARG_DIFF_DST, DNNL_ARG_WEIGHTS, DNNL_ARG_DIFF_SRC};
+    plan->user = {y_user, w_user, x_user};
+    plan->internal = {pd.diff_dst_desc(), pd.weights_desc(), pd.diff_src_desc()};
   } else {
     const dnnl::convolution_backward_weights::primitive_desc pd(e, dnnl::algorithm::convolution_direct, x_any,
                                                                 w_any, y_any, strides, pad_l, pad_r, fwd);
@@ -152,6 +161,12 @@ ffi::Error WeightGrad(F32 x, F32 dy, ffi::ResultBuffer<ffi::F32> dw, int64_t sh,
              dw->untyped_data(), sh, sw, pt, pb, pl, pr);
 }
 
+ffi::Error InputGrad(F32 dy, F32 w, ffi::ResultBuffer<ffi::F32> dx, int64_t sh, int64_t sw, int64_t pt, int64_t pb,
+                     int64_t pl, int64_t pr) {
+  return Run(kInputGrad, dx->dimensions(), dy.dimensions(), w.dimensions(), dy.untyped_data(), w.untyped_data(),
+             dx->untyped_data(), sh, sw, pt, pb, pl, pr);
+}
+
 auto Binding() {
   return ffi::Ffi::Bind()
       .Arg<F32>()
@@ -169,3 +184,4 @@ auto Binding() {
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(RaumvoConvForward, Forward, Binding());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(RaumvoConvWeightGrad, WeightGrad, Binding());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(RaumvoConvInputGrad, InputGrad, Binding());
