@@ -15,10 +15,14 @@
 // Attributes (int64): stride_h, stride_w and the zero padding of x, pad_top, pad_bottom,
 // pad_left, pad_right (>= 0, may be asymmetric). No dilation, one feature group.
 //
-// oneDNN picks its own memory layouts (format_tag::any): on NHWC as it is, the kernel gradient
-// was 3-5x slower for the decoder's few-channel layers (measured). Inputs are reordered into
-// those layouts and the result back. A plan (primitive + reorders) is cached per kind, shape
-// and attributes: creating one costs more than a small convolution. oneDNN's threads follow
+// The data (x, y and their gradients) stay NHWC as XLA holds them; oneDNN picks only the
+// kernel's layout (format_tag::any) and the kernel is reordered to it and back. Why: with NHWC
+// data oneDNN 3.2 runs its brgemm convolutions (forward, input gradient) and its NHWC kernel
+// gradient with no reorder of the data; letting it pick blocked layouts for the data too
+// (nChw16c, and a reorder of each input and output per call) was 1.27x slower per training step
+// over all the networks' convolutions, one core (docs/notes/issue-7.md, session 4). A plan
+// (primitive + reorders) is cached per kind, shape and attributes: creating one costs more than
+// a small convolution. oneDNN's threads follow
 // OpenMP (OMP_NUM_THREADS, else the CPUs of the process's affinity mask).
 
 #include <array>
@@ -67,8 +71,9 @@ std::shared_ptr<const Plan> MakePlan(const Key& key) {
   const dnnl::memory::dims strides = {sh, sw}, pad_l = {pt, pl}, pad_r = {pb, pr};
   const dnnl::memory::desc x_user(x_dims, dt::f32, tag::nhwc), y_user(y_dims, dt::f32, tag::nhwc),
       w_user(w_dims, dt::f32, tag::hwio);
-  const dnnl::memory::desc x_any(x_dims, dt::f32, tag::any), y_any(y_dims, dt::f32, tag::any),
-      w_any(w_dims, dt::f32, tag::any);
+  const dnnl::memory::desc w_any(w_dims, dt::f32, tag::any);
+  const dnnl::memory::desc& x_any = x_user;  // NHWC data (see the top of the file)
+  const dnnl::memory::desc& y_any = y_user;
   const dnnl::engine& e = Engine();
   // The gradients' primitives need the forward one as a hint (for their layout choice).
   const dnnl::convolution_forward::primitive_desc fwd(e, dnnl::prop_kind::forward_training,
