@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.test_util import check_grads
 
 from raumvo_jax.losses import (depth_consistency_loss, photometric_loss, reprojection_error, rotation_loss,
                                smoothness_loss, ssim_dissimilarity, total_loss, triplet_losses)
@@ -50,6 +51,77 @@ def test_ssim_and_reprojection_error_match_numpy(images):
     assert float(jnp.max(ssim_dissimilarity(jnp.asarray(x), jnp.asarray(x)))) < 1e-12
     out = ssim_dissimilarity(jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32))
     assert out.dtype == jnp.float32
+
+
+def test_ssim_gradients_in_both_arguments():
+    """The hand-written reverse-mode derivative against finite differences, w.r.t. x and y."""
+    rs = np.random.RandomState(6)
+    x, y = jnp.asarray(rs.rand(2, 5, 7, 3)), jnp.asarray(rs.rand(2, 5, 7, 3))
+    check_grads(jax.jit(ssim_dissimilarity), (x, y), order=1, modes=["rev"], eps=1e-6)
+    with pytest.raises(ValueError, match="H, W >= 2"):
+        ssim_dissimilarity(x[:, :1], y[:, :1])
+
+
+def test_ssim_derivative_pieces_are_the_transposes_of_the_forward():
+    """Box-mean and reflection-pad transposes against jax.linear_transpose (H = 2: both pad rows fold onto one)."""
+    from raumvo_jax.losses.photometric import (_REFLECT_HW, _clip_derivative, _mean3x3, _mean3x3_transpose,
+                                               _reflect_pad_transpose)
+
+    @jax.jit
+    def ours_and_autodiff(image, padded):
+        (pad_transpose,) = jax.linear_transpose(lambda a: jnp.pad(a, _REFLECT_HW, mode="reflect"), image)(padded)
+        (mean_transpose,) = jax.linear_transpose(_mean3x3, padded)(image)
+        return (_reflect_pad_transpose(padded), pad_transpose), (_mean3x3_transpose(image), mean_transpose)
+
+    rs = np.random.RandomState(9)
+    for h, w in ((2, 3), (5, 4)):
+        image, padded = jnp.asarray(rs.rand(1, 2, h, w)), jnp.asarray(rs.randn(1, 2, h + 2, w + 2))
+        for got, expected in ours_and_autodiff(image, padded):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-13, atol=1e-15)
+    # At the clip bounds autodiff of jnp.clip gives half the inside derivative: the hand-written one too.
+    v = jnp.asarray([-0.5, 0.0, 1e-9, 0.3, 1.0 - 1e-9, 1.0, 1.5])
+    expected = jax.vmap(jax.grad(lambda t: jnp.clip(t, 0.0, 1.0)))(v)
+    np.testing.assert_array_equal(np.asarray(_clip_derivative(v)), np.asarray(expected))
+    np.testing.assert_array_equal(np.asarray(expected), [0, 0.5, 1, 1, 1, 0.5, 0])
+
+
+def test_ssim_gradients_under_vmap_and_jit_keep_float32():
+    rs = np.random.RandomState(7)
+    x, y = jnp.asarray(rs.rand(3, 2, 5, 6, 3), jnp.float32), jnp.asarray(rs.rand(3, 2, 5, 6, 3), jnp.float32)
+    grad = jax.grad(lambda a, b: jnp.sum(jnp.sin(3 * ssim_dissimilarity(a, b))), argnums=(0, 1))
+    batched = jax.jit(jax.vmap(grad))(x, y)
+    assert all(g.dtype == jnp.float32 for g in batched)
+    one_at_a_time = jax.jit(grad)
+    for i in range(3):  # equal up to float32 rounding: the two programs fuse differently
+        for got, expected in zip(batched, one_at_a_time(x[i], y[i])):
+            np.testing.assert_allclose(np.asarray(got[i]), np.asarray(expected), rtol=1e-5, atol=1e-6)
+
+
+def test_photometric_loss_gradient_matches_the_numpy_reference(images):
+    """Gradient of the auto-masked minimum loss w.r.t. the warped images and the target.
+
+    Directional derivatives along random directions against central differences of the float64
+    numpy reference (the pixels' minima and mask stay put for so small a step).
+    """
+    target, warped = images[0], images[1:]
+    sources = warped[::-1] + 0.05 * np.random.RandomState(1).rand(*warped.shape)
+
+    def reference(w, t):
+        minimum = np.stack([_np_error(a, t) for a in w]).min(0)
+        keep = minimum < np.stack([_np_error(s, t) for s in sources]).min(0)
+        return minimum[keep].mean()
+
+    grad_w, grad_t = jax.jit(jax.grad(lambda w, t: photometric_loss(w, t, jnp.asarray(sources), automask=True)[0],
+                                      argnums=(0, 1)))(jnp.asarray(warped), jnp.asarray(target))
+    rs, eps = np.random.RandomState(8), 1e-6
+    for _ in range(3):
+        dw, dt = rs.randn(*warped.shape), rs.randn(*target.shape)
+        for direction_w, direction_t in ((dw, 0 * dt), (0 * dw, dt)):
+            numeric = (reference(warped + eps * direction_w, target + eps * direction_t)
+                       - reference(warped - eps * direction_w, target - eps * direction_t)) / (2 * eps)
+            analytic = np.sum(np.asarray(grad_w) * direction_w) + np.sum(np.asarray(grad_t) * direction_t)
+            assert abs(numeric) > 1e-3
+            np.testing.assert_allclose(analytic, numeric, rtol=1e-7)
 
 
 def test_photometric_minimum_and_automask_match_numpy(images):
