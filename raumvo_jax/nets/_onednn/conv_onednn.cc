@@ -15,14 +15,17 @@
 // Attributes (int64): stride_h, stride_w and the zero padding of x, pad_top, pad_bottom,
 // pad_left, pad_right (>= 0, may be asymmetric). No dilation, one feature group.
 //
-// The data (x, y and their gradients) stay NHWC as XLA holds them; oneDNN picks only the
-// kernel's layout (format_tag::any) and the kernel is reordered to it and back. Why: with NHWC
-// data oneDNN 3.2 runs its brgemm convolutions (forward, input gradient) and its NHWC kernel
-// gradient with no reorder of the data; letting it pick blocked layouts for the data too
-// (nChw16c, and a reorder of each input and output per call) was 1.27x slower per training step
-// over all the networks' convolutions, one core (docs/notes/issue-7.md, session 4). A plan
-// (primitive + reorders) is cached per kind, shape and attributes: creating one costs more than
-// a small convolution. oneDNN's threads follow
+// The forward pass and the input gradient take and give the data (x, y, dx, dy) in NHWC as XLA
+// holds it; oneDNN picks the kernel's layout (format_tag::any), and the kernel is reordered to it
+// and back. Why: with NHWC data oneDNN 3.2 runs its brgemm kernels with no reorder of the data,
+// faster than its blocked layouts (nChw16c) plus a reorder of each input and output per call
+// (forward 1.93 -> 1.60 s, input gradient 1.76 -> 1.47 s per training step, one core;
+// docs/notes/issue-7.md, session 4). The kernel gradient lets oneDNN pick the data layouts too:
+// its NHWC kernel gradient (jit:avx512_core) was faster still (2.53 -> 1.82 s) but corrupted the
+// heap with two OpenMP threads on small channel counts (tests/test_nets_conv.py's tiny network,
+// "double free or corruption"; fine with one thread), so it is not used. A plan (primitive +
+// reorders) is cached per kind, shape and attributes: creating one costs more than a small
+// convolution. oneDNN's threads follow
 // OpenMP (OMP_NUM_THREADS, else the CPUs of the process's affinity mask).
 
 #include <array>
@@ -72,8 +75,11 @@ std::shared_ptr<const Plan> MakePlan(const Key& key) {
   const dnnl::memory::desc x_user(x_dims, dt::f32, tag::nhwc), y_user(y_dims, dt::f32, tag::nhwc),
       w_user(w_dims, dt::f32, tag::hwio);
   const dnnl::memory::desc w_any(w_dims, dt::f32, tag::any);
-  const dnnl::memory::desc& x_any = x_user;  // NHWC data (see the top of the file)
-  const dnnl::memory::desc& y_any = y_user;
+  // NHWC data for the forward pass and the input gradient, oneDNN's choice for the kernel gradient
+  // (see the top of the file).
+  const bool plain_data = kind != kWeightGrad;
+  const dnnl::memory::desc x_any = plain_data ? x_user : dnnl::memory::desc(x_dims, dt::f32, tag::any);
+  const dnnl::memory::desc y_any = plain_data ? y_user : dnnl::memory::desc(y_dims, dt::f32, tag::any);
   const dnnl::engine& e = Engine();
   // The gradients' primitives need the forward one as a hint (for their layout choice).
   const dnnl::convolution_forward::primitive_desc fwd(e, dnnl::prop_kind::forward_training,
