@@ -12,8 +12,8 @@ uses cannot load a half-written library.
 
 ``register()`` does all of that once per process and registers the three handlers (forward
 convolution, kernel gradient, input gradient) with ``jax.ffi.register_ffi_target(...,
-platform="cpu")`` as :data:`FORWARD_TARGET`, :data:`WEIGHT_GRAD_TARGET` and :data:`INPUT_GRAD_TARGET`; :class:`OneDNNUnavailable` says what is
-missing. Used by :mod:`raumvo_jax.nets.conv`.
+platform="cpu")`` as :data:`FORWARD_TARGET`, :data:`WEIGHT_GRAD_TARGET` and
+:data:`INPUT_GRAD_TARGET`; :class:`OneDNNUnavailable` says what is missing. Used by :mod:`raumvo_jax.nets.conv`.
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ import shutil
 import subprocess
 import threading
 
-__all__ = ["OneDNNUnavailable", "register", "FORWARD_TARGET", "WEIGHT_GRAD_TARGET", "INPUT_GRAD_TARGET", "INSTALL_HINT"]
+__all__ = ["OneDNNUnavailable", "register", "FORWARD_TARGET", "WEIGHT_GRAD_TARGET", "INPUT_GRAD_TARGET",
+           "INSTALL_HINT"]
 
 FORWARD_TARGET = "raumvo_onednn_conv_forward"
 WEIGHT_GRAD_TARGET = "raumvo_onednn_conv_weight_grad"

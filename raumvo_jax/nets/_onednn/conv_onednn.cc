@@ -23,10 +23,10 @@
 // docs/notes/issue-7.md, session 4). The kernel gradient lets oneDNN pick the data layouts too:
 // its NHWC kernel gradient (jit:avx512_core) was faster still (2.53 -> 1.82 s) but corrupted the
 // heap with two OpenMP threads on small channel counts (tests/test_nets_conv.py's tiny network,
-// "double free or corruption"; fine with one thread), so it is not used. A plan (primitive +
-// reorders) is cached per kind, shape and attributes: creating one costs more than a small
-// convolution. oneDNN's threads follow
-// OpenMP (OMP_NUM_THREADS, else the CPUs of the process's affinity mask).
+// "double free or corruption"; fine with one thread), so it is not used.
+// A plan (primitive + reorders) is cached per kind, shape and attributes: creating one costs more
+// than a small convolution. oneDNN's threads follow OpenMP (OMP_NUM_THREADS, else the CPUs of the
+// process's affinity mask).
 
 #include <array>
 #include <cstdint>
