@@ -10,7 +10,8 @@ shifted-slice box sums vectorise poorly on the CPU) and has a hand-written
 reverse-mode derivative (``jax.custom_vjp``): autodiff of the box means and
 the reflection pad built one pad-and-add per shifted slice in the backward
 pass. Together they cut the loss's forward + backward CPU time at 640x192,
-batch 4 (two sources, auto-mask) about 3x against plain autodiff on NHWC.
+batch 4 (two sources, auto-mask) about 3x against plain autodiff on NHWC
+(``benchmarks/bench_custom_grads.py`` times the SSIM alone).
 """
 
 from __future__ import annotations

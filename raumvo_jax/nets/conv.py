@@ -10,7 +10,8 @@ hand to ``flax.linen.Conv``:
   (``jax.lax.platform_dependent``), so the same code runs on GPU. Why: on the ResNet18
   shapes XLA CPU's kernel gradients run at 13-47 GFLOP/s and its forward convolutions of the
   depth decoder at 12-54, 1.3-5x and 3-4x slower than oneDNN's; its input gradients are
-  0.8-2.4x slower (docs/notes/issue-7.md, benchmarks/bench_conv_onednn.py). Needs the extra ``raumvo-jax[onednn]`` and a C++ compiler (see
+  0.8-2.4x slower (docs/notes/issue-7.md, benchmarks/bench_conv_onednn.py). Needs the extra
+  ``raumvo-jax[onednn]`` and a C++ compiler (see
   :mod:`raumvo_jax.nets._onednn`); float32, 2-D NHWC / HWIO / NHWC, no dilation, one
   feature group, non-negative padding. Reverse mode only (``jax.grad`` / ``jax.vjp``; a
   custom_vjp has no forward-mode rule), not differentiable twice. The values equal XLA's to

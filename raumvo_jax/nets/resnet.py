@@ -85,9 +85,9 @@ def max_pool_3x3_stride2(x):
     derivative (forward and reverse mode) goes, per window, to the one tap that holds its
     maximum, the first in row-major order when several tie (torch's rule; a NaN counts as the
     maximum and propagates). Why not reduce_window or a chain of ``jnp.maximum``: on XLA CPU
-    their gradients cost 0.43 s (select-and-scatter over s32 index arrays) and 0.95 s (the
-    max chain's selects, recomputed per input element) for fwd + bwd at (8, 96, 320, 64), one
-    core; this rule on four parity planes costs 0.15 s (docs/notes/issue-7.md, session 4).
+    their gradients (select-and-scatter over s32 index arrays; the max chain's selects,
+    recomputed per input element) are 5-6x slower than this rule on four parity planes for
+    fwd + bwd at (8, 96, 320, 64), one core (``benchmarks/bench_custom_grads.py``).
     """
     return _max_and_tap(x)[0]
 
