@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from raumvo_jax._atomic import atomic_write_text
+from raumvo_jax.f2f._matches import check_robust
 from raumvo_jax.geometry import se3
 
 __all__ = [
@@ -54,7 +55,6 @@ __all__ = [
     "PairDiagnostics",
     "OdometryResult",
     "check_mode",
-    "check_robust",
     "check_estimators",
     "pad_matches",
     "network_frame",
@@ -135,14 +135,6 @@ class OdometrySettings:
             "f2f_robust": config["f2f"].get("robust"),  # runs from before the key: the plain solve
         }
         return cls(**{**settings, **changes})
-
-
-def check_robust(robust) -> None:
-    """Raise ``ValueError`` unless ``robust`` is None or a name of ``raumvo_jax.f2f.ROBUST_MODES``."""
-    from raumvo_jax.f2f import ROBUST_MODES
-
-    if robust is not None and robust not in ROBUST_MODES:
-        raise ValueError(f"F2F robust mode must be None or one of {ROBUST_MODES}, got {robust!r}")
 
 
 def check_mode(mode: str, f2f_init: str = "pose_net", scale_source: str = "f2f") -> None:
@@ -428,14 +420,12 @@ def _default_f2f_solver(max_steps: int = 50, min_matches: int = 8, robust: str |
     """
     import jax
 
-    from raumvo_jax.f2f import bearings_from_matches, solve_f2f
+    from raumvo_jax.f2f import solve_matches
 
     @jax.jit
     def solve(keypoints_a, keypoints_b, weights, K, R_init):
-        f_a = bearings_from_matches(keypoints_a, K)
-        f_b = bearings_from_matches(keypoints_b, K)
-        res = solve_f2f(f_a, f_b, R_init, weights, adjoint="stop", max_steps=max_steps, min_matches=min_matches,
-                        robust=robust)
+        res = solve_matches(keypoints_a, keypoints_b, weights, K, R_init, adjoint="stop", max_steps=max_steps,
+                            min_matches=min_matches, robust=robust)
         return {
             "rotation": res.rotation,
             "translation": res.translation,

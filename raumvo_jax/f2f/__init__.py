@@ -1,6 +1,8 @@
 """F2F: the frame-to-frame rotation of Kneip and Lynen, batched and differentiable.
 
 Public API (stable; names may grow):
+- :func:`solve_matches` (pixel matches -> :class:`F2FResult`, the entry point of training and
+  odometry), :func:`check_robust`;
 - :func:`solve_f2f` -> :class:`F2FResult`, :class:`Robust` (optional robust kernel);
   ``ROBUST_MODES``: the names ``solve_f2f``'s ``robust`` takes;
 - starts: :func:`identity_start`, :func:`rotation_start` (pose network),
@@ -13,8 +15,8 @@ Public API (stable; names may grow):
 """
 
 from raumvo_jax.f2f._bearings import bearings_from_matches, weights_from_confidence
+from raumvo_jax.f2f._matches import ROBUST_MODES, check_robust, solve_matches
 from raumvo_jax.f2f._solve import (
-    KERNELS,
     F2FResult,
     Robust,
     constant_motion_start,
@@ -26,13 +28,13 @@ from raumvo_jax.f2f._solve import (
     solve_f2f,
 )
 
-ROBUST_MODES = (*KERNELS, "consensus")  # names of solve_f2f's `robust` (besides None and a Robust)
-
 __all__ = [
     "ROBUST_MODES",
     "F2FResult",
     "Robust",
     "solve_f2f",
+    "solve_matches",
+    "check_robust",
     "identity_start",
     "rotation_start",
     "constant_motion_start",

@@ -57,30 +57,19 @@ def phase_weights(loss_config: dict, phase: int) -> dict:
 
 def _f2f_rotation(batch, omega_network, f2f_config):
     """F2F on both pairs of every triplet: (log_rotation (B, 2, 3), rotation valid (B, 2) bool)."""
-    from raumvo_jax.f2f import bearings_from_matches, solve_f2f
+    from raumvo_jax.f2f import solve_matches
 
-    adjoint = f2f_config["adjoint"]
     b, pairs, n, _ = batch["keypoints_a"].shape
-    K = jnp.repeat(batch["K"], pairs, axis=0)
-    bearings_a = bearings_from_matches(batch["keypoints_a"].reshape(b * pairs, n, 2), K)
-    bearings_b = bearings_from_matches(batch["keypoints_b"].reshape(b * pairs, n, 2), K)
-    weights = batch["match_weights"].reshape(b * pairs, n)
-    omega_init = omega_network.reshape(b * pairs, 3)
-    if adjoint == "stop":
-        omega_init = jax.lax.stop_gradient(omega_init)
-    R_init = so3.exp(omega_init)
-    result = solve_f2f(bearings_a, bearings_b, R_init, weights, adjoint=adjoint,
-                       max_steps=int(f2f_config["max_steps"]), min_matches=int(f2f_config["min_matches"]),
-                       robust=f2f_config.get("robust"))
+    result = solve_matches(batch["keypoints_a"].reshape(b * pairs, n, 2), batch["keypoints_b"].reshape(b * pairs, n, 2),
+                           batch["match_weights"].reshape(b * pairs, n), jnp.repeat(batch["K"], pairs, axis=0),
+                           so3.exp(omega_network.reshape(b * pairs, 3)), adjoint=f2f_config["adjoint"],
+                           max_steps=int(f2f_config["max_steps"]), min_matches=int(f2f_config["min_matches"]),
+                           robust=f2f_config.get("robust"))
     # The rotation is supervised wherever F2F's rotation is valid (finite, from >= min_matches
     # valid matches): its strict `success` also needs a well-posed translation, which would drop
     # exactly the pairs (standing still, turning on the spot) where the rotation is best
     # determined and matters most.
-    success = result.rotation_valid
-    log_rotation = result.log_rotation
-    if adjoint == "stop":
-        log_rotation = jax.lax.stop_gradient(log_rotation)
-    return log_rotation.reshape(b, pairs, 3), success.reshape(b, pairs)
+    return result.log_rotation.reshape(b, pairs, 3), result.rotation_valid.reshape(b, pairs)
 
 
 def _check_batch(batch):
@@ -105,7 +94,7 @@ def make_loss_fn(config: dict, phase: int):
     f2f_config = config["f2f"]
     if f2f_config["adjoint"] not in F2F_ADJOINTS:
         raise ValueError(f"config f2f.adjoint must be one of {F2F_ADJOINTS}, got {f2f_config['adjoint']!r}")
-    from raumvo_jax.odometry import check_robust
+    from raumvo_jax.f2f import check_robust
 
     try:
         check_robust(f2f_config.get("robust"))
