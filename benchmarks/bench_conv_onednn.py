@@ -1,4 +1,4 @@
-"""The networks' convolutions, forward and both gradients: XLA's against oneDNN's custom calls (raumvo_jax.nets.conv).
+"""The networks' convolutions, forward and both gradients: XLA's against oneDNN's custom calls (raumvo_jax.nets.onednn).
 
 For each convolution shape of the 640x192 training step (ResNet18 encoders at batch 8 = the
 pose network's 2B pairs, the depth decoder at batch 4), times the forward convolution by XLA
@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
 
 from _timing import median_times  # noqa: E402
-from raumvo_jax.nets.conv import conv_forward_onednn, conv_input_grad_onednn, conv_weight_grad_onednn  # noqa: E402
+from raumvo_jax.nets.onednn import conv_forward_onednn, conv_input_grad_onednn, conv_weight_grad_onednn  # noqa: E402
 
 
 

@@ -1,13 +1,19 @@
 """Networks: shapes, ranges, published sizes, the depth mapping and the torchvision converter."""
 
+import ast
+import functools
 import os
+import pathlib
 import tempfile
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax import lax
 
+import raumvo_jax.nets
 from raumvo_jax.nets import DepthNet, PoseNet, ResNet18Encoder, disparity_to_depth
 from raumvo_jax.nets.convert import WeightFileError, encoder_variables, load_torchvision_resnet18
 from raumvo_jax.nets.resnet import max_pool_3x3_stride2, normalize_input
@@ -152,6 +158,45 @@ def test_max_pool_gradients_and_nan():
     check_grads(jax.jit(jax.vmap(max_pool_3x3_stride2)), (x[None],), order=1, modes=["rev"], eps=1e-6)
     y = max_pool_3x3_stride2(x.at[0, 3, 4, 1].set(jnp.nan))
     assert bool(jnp.isnan(y[0, 1:3, 2, 1]).all()) and int(jnp.isnan(y).sum()) == 2  # a NaN is not hidden
+
+
+def test_the_conv_field_builds_every_convolution():
+    """A network's ``conv`` reaches each of its layers and changes no parameter."""
+    calls = []
+
+    def recording(lhs, rhs, *args, **kwargs):
+        calls.append(tuple(rhs.shape))
+        return lax.conv_general_dilated(lhs, rhs, *args, **kwargs)
+
+    conv = functools.partial(nn.Conv, conv_general_dilated=recording)
+    x = jax.ShapeDtypeStruct((2, 32, 64, 3), jnp.float32)
+    small = {"stage_sizes": (1, 1, 1, 1), "width_divisor": 16}
+    # DepthNet: stem, 4 blocks of 2, 3 shortcuts, 11 decoder convs; PoseNet: 12 + 4.
+    for net, inputs, num_convs in ((DepthNet, (x,), 23), (PoseNet, (x, x), 16)):
+        calls.clear()
+        ours = jax.eval_shape(lambda *a: net(conv=conv, **small).init(jax.random.key(0), *a, train=False), *inputs)
+        default = jax.eval_shape(lambda *a: net(**small).init(jax.random.key(0), *a, train=False), *inputs)
+        assert jax.tree_util.tree_structure(ours) == jax.tree_util.tree_structure(default)
+        assert jax.tree_util.tree_leaves(ours) == jax.tree_util.tree_leaves(default)  # shapes and dtypes
+        kernels = [tuple(v.shape) for p, v in jax.tree_util.tree_leaves_with_path(ours["params"])
+                   if "kernel" in jax.tree_util.keystr(p)]
+        assert len(kernels) == num_convs and sorted(calls) == sorted(kernels)
+
+
+def test_the_networks_import_nothing_of_the_onednn_plugin():
+    """raumvo_jax.nets.onednn is a plugin for the ``conv`` field: the network modules never import it."""
+    root = pathlib.Path(raumvo_jax.nets.__file__).parent
+    files = sorted(root.glob("*.py"))
+    assert {f.name for f in files} >= {"__init__.py", "resnet.py", "depth.py", "pose.py", "convert.py"}
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text(), os.fspath(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or "", *(a.name for a in node.names)]
+            else:
+                continue
+            assert not any("onednn" in name for name in names), f"{path.name}:{node.lineno} imports {names}"
 
 
 def test_bad_inputs_name_the_argument():

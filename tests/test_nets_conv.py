@@ -1,4 +1,4 @@
-"""The oneDNN convolution (raumvo_jax.nets.conv): forward and both gradients against XLA's and float64 references."""
+"""The oneDNN plugin (raumvo_jax.nets.onednn): forward and both gradients against XLA's and float64 references."""
 
 import functools
 import importlib.metadata
@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from jax import lax
 
-from raumvo_jax.nets import _onednn
+from raumvo_jax.nets import DepthNet, PoseNet, onednn as plugin
 from raumvo_jax.nets.depth import Conv3x3Reflect
+from raumvo_jax.nets.onednn import (OneDNNConv, OneDNNUnavailable, _build, conv_forward_onednn,
+                                    conv_general_dilated_onednn, conv_input_grad_onednn, conv_weight_grad_onednn)
 from raumvo_jax.nets.pose import PoseDecoder
 from raumvo_jax.nets.resnet import BasicBlock
-from raumvo_jax.nets.conv import (OneDNNUnavailable, check_conv_backend, conv_forward_onednn, conv_general_dilated_for,
-                                  conv_general_dilated_onednn, conv_input_grad_onednn, conv_weight_grad_onednn)
 from raumvo_jax.train.state import conv_backend, host_init, make_models
 
 NHWC = ("NHWC", "HWIO", "NHWC")
@@ -26,10 +26,10 @@ NHWC = ("NHWC", "HWIO", "NHWC")
 def onednn():
     """Skip (with what is missing) where oneDNN or a compiler is not installed."""
     try:
-        _onednn.register()
+        plugin.register()
     except OneDNNUnavailable as exc:
         pytest.skip(f"oneDNN custom calls unavailable: {exc}")
-    return (_onednn.FORWARD_TARGET, _onednn.WEIGHT_GRAD_TARGET, _onednn.INPUT_GRAD_TARGET)
+    return (plugin.FORWARD_TARGET, plugin.WEIGHT_GRAD_TARGET, plugin.INPUT_GRAD_TARGET)
 
 
 def _forward_reference(x, k, strides, padding):
@@ -166,10 +166,11 @@ def _ffi_targets(jaxpr, counts=None):
 
 
 def test_networks_send_every_convolution_through_the_custom_calls(onednn):
-    """DepthNet and PoseNet thread the setting to each of their convolutions (lowered, not compiled)."""
+    """make_models' "onednn" reaches each convolution of DepthNet and PoseNet (lowered, not compiled)."""
     images = jax.ShapeDtypeStruct((2, 32, 64, 3), jnp.float32)
     small = {"encoder_blocks": [1, 1, 1, 1], "width_divisor": 16}
     (depth_xla, pose_xla), (depth_net, pose_net) = make_models(small), make_models({**small, "conv_backend": "onednn"})
+    assert depth_net.conv is pose_net.conv is OneDNNConv and depth_xla.conv is pose_xla.conv is nn.Conv
     for xla_net, net, inputs in ((depth_xla, depth_net, (images,)), (pose_xla, pose_net, (images, images))):
         variables = jax.eval_shape(lambda *x: xla_net.init(jax.random.key(0), *x), *inputs)
 
@@ -191,29 +192,28 @@ def test_networks_send_every_convolution_through_the_custom_calls(onednn):
 class _TinyNet(nn.Module):
     """One of each convolution the networks use: stem-like 7x7/2, a stride-2 BasicBlock, the decoders'."""
 
-    conv_backend: str
+    conv: object
 
     @nn.compact
     def __call__(self, x):
-        x = nn.relu(nn.Conv(8, (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False,
-                            conv_general_dilated=conv_general_dilated_for(self.conv_backend))(x))
-        x = BasicBlock(16, 2, conv_backend=self.conv_backend)(x, train=True)
-        x = nn.elu(Conv3x3Reflect(4, conv_backend=self.conv_backend)(x))
-        return PoseDecoder(channels=8, conv_backend=self.conv_backend)(x)
+        x = nn.relu(self.conv(8, (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False)(x))
+        x = BasicBlock(16, 2, conv=self.conv)(x, train=True)
+        x = nn.elu(Conv3x3Reflect(4, conv=self.conv)(x))
+        return PoseDecoder(channels=8, conv=self.conv)(x)
 
 
 def test_tiny_network_gradient_equal_with_both_backends(onednn):
     images = jax.random.uniform(jax.random.key(0), (3, 16, 24, 6), jnp.float32)
-    abstract = jax.eval_shape(lambda x: _TinyNet("xla").init(jax.random.key(1), x), images)
+    abstract = jax.eval_shape(lambda x: _TinyNet(nn.Conv).init(jax.random.key(1), x), images)
     variables = host_init(abstract, np.array([0, 1], np.uint32), 0)  # numpy draws: no threefry to compile
 
-    def loss(backend):
+    def loss(conv):
         def f(params):
-            pose, _ = _TinyNet(backend).apply({**variables, "params": params}, images, mutable=["batch_stats"])
+            pose, _ = _TinyNet(conv).apply({**variables, "params": params}, images, mutable=["batch_stats"])
             return jnp.sum(jnp.sin(100.0 * pose))
         return jax.jit(jax.value_and_grad(f))
 
-    (value, grads), (xla_value, xla_grads) = loss("onednn")(variables["params"]), loss("xla")(variables["params"])
+    (value, grads), (xla_value, xla_grads) = loss(OneDNNConv)(variables["params"]), loss(nn.Conv)(variables["params"])
     np.testing.assert_allclose(float(value), float(xla_value), rtol=1e-6)
     leaves = jax.tree_util.tree_leaves_with_path(grads)
     assert len(leaves) == len(jax.tree_util.tree_leaves(xla_grads)) > 10
@@ -235,10 +235,12 @@ def test_other_platforms_use_xla(onednn):
 
 
 def test_backend_names_and_missing_onednn(monkeypatch):
-    assert conv_general_dilated_for("xla") is lax.conv_general_dilated
     assert conv_backend({}) == "xla"  # the default: nothing changes without the extra
-    with pytest.raises(ValueError, match=r"conv_backend must be one of \['xla', 'onednn'\], got 'cudnn'"):
-        check_conv_backend("cudnn")
+    for nets in (make_models({}), make_models({"conv_backend": "onednn", "dtype": "bfloat16"}, xla_convolutions=True)):
+        assert [net.conv for net in nets] == [nn.Conv, nn.Conv]  # nothing checked or built for XLA's
+    assert DepthNet().conv is PoseNet().conv is nn.Conv
+    with pytest.raises(ValueError, match=r"config model.conv_backend must be one of \['xla', 'onednn'\], got 'cudnn'"):
+        conv_backend({"conv_backend": "cudnn"})
     with pytest.raises(ValueError, match="config model.conv_backend='onednn' needs model.dtype 'float32'"):
         conv_backend({"conv_backend": "onednn", "dtype": "bfloat16"})
 
@@ -249,26 +251,27 @@ def test_backend_names_and_missing_onednn(monkeypatch):
             raise importlib.metadata.PackageNotFoundError(name)
         return real(name)
 
-    monkeypatch.setattr(_onednn, "_registered", False)
+    monkeypatch.setattr(_build, "_registered", False)
     monkeypatch.setattr(importlib.metadata, "distribution", no_onednn)
     with pytest.raises(ValueError, match=r"config model.conv_backend='onednn': oneDNN is not installed .*"
                                          r"pip install 'raumvo-jax\[onednn\]'"):
         make_models({"conv_backend": "onednn"})
-    with pytest.raises(OneDNNUnavailable, match="oneDNN is not installed"):
-        conv_general_dilated_for("onednn")
+    x, k = jnp.zeros((1, 8, 8, 2), jnp.float32), jnp.zeros((3, 3, 2, 4), jnp.float32)
+    with pytest.raises(OneDNNUnavailable, match="oneDNN is not installed"):  # at the first trace, not when lowering
+        jax.eval_shape(lambda x, k: conv_general_dilated_onednn(x, k, (1, 1), "SAME", dimension_numbers=NHWC), x, k)
 
 
 def test_missing_compiler_and_cached_build(onednn, monkeypatch, tmp_path):
-    monkeypatch.setattr(_onednn.shutil, "which", lambda name: None)
+    monkeypatch.setattr(_build.shutil, "which", lambda name: None)
     monkeypatch.setenv("CXX", "")
     with pytest.raises(OneDNNUnavailable, match="no C.. compiler found"):
-        _onednn._build_plan()
+        _build._build_plan()
     monkeypatch.undo()
     # The build's name follows its content: another source is another library, never a stale one.
     monkeypatch.setenv("RAUMVO_JAX_CACHE_DIR", os.fspath(tmp_path))
-    target, _ = _onednn._build_plan()
+    target, _ = _build._build_plan()
     assert target.parent == tmp_path / "onednn" and target.name.startswith("conv_onednn-")
     changed = tmp_path / "conv_backend.cc"
-    changed.write_text(_onednn._SOURCE.read_text() + "\n// changed\n")
-    monkeypatch.setattr(_onednn, "_SOURCE", changed)
-    assert _onednn._build_plan()[0] != target
+    changed.write_text(_build._SOURCE.read_text() + "\n// changed\n")
+    monkeypatch.setattr(_build, "_SOURCE", changed)
+    assert _build._build_plan()[0] != target

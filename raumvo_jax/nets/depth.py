@@ -18,8 +18,7 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
-from raumvo_jax.nets.conv import conv_general_dilated_for
-from raumvo_jax.nets.resnet import ResNet18Encoder
+from raumvo_jax.nets.resnet import ConvDef, ResNet18Encoder
 
 __all__ = ["DepthNet", "DepthDecoder", "disparity_to_depth", "Conv3x3Reflect"]
 
@@ -27,17 +26,19 @@ DECODER_CHANNELS = (16, 32, 64, 128, 256)
 
 
 class Conv3x3Reflect(nn.Module):
-    """3x3 convolution after reflection padding by one pixel (Monodepth2's ``Conv3x3``)."""
+    """3x3 convolution after reflection padding by one pixel (Monodepth2's ``Conv3x3``).
+
+    (B, H, W, Ci) -> (B, H, W, ``features``); ``conv``: :data:`~raumvo_jax.nets.resnet.ConvDef`.
+    """
 
     features: int
     dtype: Any = jnp.float32
-    conv_backend: str = "xla"
+    conv: ConvDef = nn.Conv
 
     @nn.compact
     def __call__(self, x):
         x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
-        return nn.Conv(self.features, (3, 3), padding="VALID", dtype=self.dtype, name="conv",
-                       conv_general_dilated=conv_general_dilated_for(self.conv_backend))(x)
+        return self.conv(self.features, (3, 3), padding="VALID", dtype=self.dtype, name="conv")(x)
 
 
 def _upsample2(x):
@@ -50,11 +51,11 @@ class DepthDecoder(nn.Module):
 
     channels: tuple = DECODER_CHANNELS
     dtype: Any = jnp.float32
-    conv_backend: str = "xla"
+    conv: ConvDef = nn.Conv
 
     @nn.compact
     def __call__(self, features):
-        conv = functools.partial(Conv3x3Reflect, dtype=self.dtype, conv_backend=self.conv_backend)
+        conv = functools.partial(Conv3x3Reflect, dtype=self.dtype, conv=self.conv)
         x = features[-1]
         for i in range(4, -1, -1):
             x = nn.elu(conv(self.channels[i], name=f"upconv_{i}_0")(x))
@@ -70,21 +71,22 @@ class DepthNet(nn.Module):
     """images (B, H, W, 3) in [0, 1] (H, W multiples of 32) -> disparity (B, H, W, 1) float32 in (0, 1).
 
     ``stage_sizes`` / ``width_divisor``: smaller networks for tests (defaults: Monodepth2's).
-    ``conv_backend``: "xla" | "onednn", the library that runs the convolutions (:mod:`raumvo_jax.nets.conv`).
+    ``conv`` (:data:`~raumvo_jax.nets.resnet.ConvDef`, default ``flax.linen.Conv``): builds every
+    convolution of the encoder and the decoder; it picks the library that computes them, not the
+    parameters.
     """
 
     dtype: Any = jnp.float32
     stage_sizes: tuple = (2, 2, 2, 2)
     width_divisor: int = 1
-    conv_backend: str = "xla"
+    conv: ConvDef = nn.Conv
 
     @nn.compact
     def __call__(self, images, train: bool = False):
         features = ResNet18Encoder(3, tuple(self.stage_sizes), self.width_divisor, dtype=self.dtype,
-                                   conv_backend=self.conv_backend, name="encoder")(images, train)
+                                   conv=self.conv, name="encoder")(images, train)
         channels = tuple(max(c // self.width_divisor, 1) for c in DECODER_CHANNELS)
-        return DepthDecoder(channels, dtype=self.dtype, conv_backend=self.conv_backend,
-                            name="decoder")(features)
+        return DepthDecoder(channels, dtype=self.dtype, conv=self.conv, name="decoder")(features)
 
 
 def disparity_to_depth(disparity, min_depth: float = 0.1, max_depth: float = 100.0):

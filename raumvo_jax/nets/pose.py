@@ -8,8 +8,8 @@ docs/INTERFACES.md). Images (B, H, W, 3) in [0, 1], a earlier than b.
 Decoder (the paper's, as Monodepth2's ``PoseDecoder``): 1x1 conv to 256 + ReLU,
 two 3x3 convs of 256 + ReLU, a 1x1 conv to 6 values, spatial mean, times 0.01
 (``translation_scale`` / ``rotation_scale``: the same 0.01 by default; a config may
-scale the translation up so that it learns as fast as the depth, see
-experiments/configs/cpu_small.py).
+scale the translation up so that it learns as fast as the depth, through
+``model.pose_translation_scale``).
 """
 
 from __future__ import annotations
@@ -20,8 +20,7 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
-from raumvo_jax.nets.conv import conv_general_dilated_for
-from raumvo_jax.nets.resnet import ResNet18Encoder
+from raumvo_jax.nets.resnet import ConvDef, ResNet18Encoder
 
 __all__ = ["PoseNet", "PoseDecoder", "POSE_OUTPUT_SCALE"]
 
@@ -30,19 +29,21 @@ POSE_OUTPUT_SCALE = 0.01
 
 
 class PoseDecoder(nn.Module):
-    """Last encoder feature (B, h, w, 512) -> pose vector (B, 6) ``[t, omega]``."""
+    """Last encoder feature (B, h, w, 512) -> pose vector (B, 6) ``[t, omega]``.
+
+    ``conv``: :data:`~raumvo_jax.nets.resnet.ConvDef`, builds the four convolutions.
+    """
 
     dtype: Any = jnp.float32
     channels: int = 256
     translation_scale: float = POSE_OUTPUT_SCALE
     rotation_scale: float = POSE_OUTPUT_SCALE
-    conv_backend: str = "xla"
+    conv: ConvDef = nn.Conv
 
     @nn.compact
     def __call__(self, feature):
         c = self.channels
-        conv = functools.partial(nn.Conv, dtype=self.dtype,
-                                 conv_general_dilated=conv_general_dilated_for(self.conv_backend))
+        conv = functools.partial(self.conv, dtype=self.dtype)
         x = nn.relu(conv(c, (1, 1), name="squeeze")(feature))
         x = nn.relu(conv(c, (3, 3), padding=((1, 1), (1, 1)), name="pose_0")(x))
         x = nn.relu(conv(c, (3, 3), padding=((1, 1), (1, 1)), name="pose_1")(x))
@@ -56,7 +57,9 @@ class PoseNet(nn.Module):
     """(image_a, image_b) each (B, H, W, 3) in [0, 1] -> (B, 6) ``[t, omega]`` of ``T_a_b``.
 
     ``stage_sizes`` / ``width_divisor``: smaller networks for tests (defaults: the paper's).
-    ``conv_backend``: "xla" | "onednn", the library that runs the convolutions (:mod:`raumvo_jax.nets.conv`).
+    ``conv`` (:data:`~raumvo_jax.nets.resnet.ConvDef`, default ``flax.linen.Conv``): builds every
+    convolution of the encoder and the decoder; it picks the library that computes them, not the
+    parameters.
     """
 
     dtype: Any = jnp.float32
@@ -64,7 +67,7 @@ class PoseNet(nn.Module):
     width_divisor: int = 1
     translation_scale: float = POSE_OUTPUT_SCALE
     rotation_scale: float = POSE_OUTPUT_SCALE
-    conv_backend: str = "xla"
+    conv: ConvDef = nn.Conv
 
     @nn.compact
     def __call__(self, image_a, image_b, train: bool = False):
@@ -74,7 +77,6 @@ class PoseNet(nn.Module):
             )
         x = jnp.concatenate([image_a, image_b], axis=-1)
         features = ResNet18Encoder(6, tuple(self.stage_sizes), self.width_divisor, dtype=self.dtype,
-                                   conv_backend=self.conv_backend, name="encoder")(x, train)
+                                   conv=self.conv, name="encoder")(x, train)
         return PoseDecoder(dtype=self.dtype, channels=256 // self.width_divisor, translation_scale=self.translation_scale,
-                           rotation_scale=self.rotation_scale, conv_backend=self.conv_backend,
-                           name="decoder")(features[-1])
+                           rotation_scale=self.rotation_scale, conv=self.conv, name="decoder")(features[-1])

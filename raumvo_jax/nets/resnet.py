@@ -4,8 +4,11 @@ Padding is explicit and symmetric (((1, 1), (1, 1)) for 3x3 convs and the
 max-pool, ((3, 3), (3, 3)) for the 7x7 stem) so that torchvision weights give
 the same features (``'SAME'`` pads (0, 1) on even sizes with stride 2).
 BatchNorm follows torchvision: eps 1e-5, momentum 0.1 (Flax momentum 0.9).
-``conv_backend`` ("xla" | "onednn") picks the library that runs the convolutions
-(:mod:`raumvo_jax.nets.conv`); parameters are the same, values equal to float32 rounding.
+Every module takes its convolution as a field ``conv`` (:data:`ConvDef`, flax's
+examples/imagenet ResNet convention), ``flax.linen.Conv`` by default, and passes it down to
+its submodules: the network's caller picks the library that computes the convolutions once
+(e.g. :data:`raumvo_jax.nets.onednn.OneDNNConv`, chosen by ``raumvo_jax.train.state.make_models``)
+and the parameters stay the same.
 
 ``ResNet18Encoder(num_input_channels)(x, train) -> [f0, ..., f4]`` returns
 Monodepth2's five feature maps: after the stem ReLU (64 ch, 1/2), after each
@@ -16,18 +19,22 @@ so that :mod:`raumvo_jax.nets.convert` is a rename plus transposes.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from raumvo_jax.nets.conv import conv_general_dilated_for
-
-__all__ = ["ResNet18Encoder", "BasicBlock", "ENCODER_CHANNELS", "normalize_input", "max_pool_3x3_stride2"]
+__all__ = ["ResNet18Encoder", "BasicBlock", "ENCODER_CHANNELS", "normalize_input", "max_pool_3x3_stride2", "ConvDef"]
 
 ENCODER_CHANNELS = (64, 64, 128, 256, 512)
+
+# The convolution a network builds its layers with: ``flax.linen.Conv`` or anything called like
+# it, ``conv(features, kernel_size, strides=, padding=, use_bias=, dtype=, name=)`` returning a
+# module with Conv's parameters (``kernel`` (KH, KW, Ci, Co) HWIO, ``bias`` (Co,)), such as
+# ``functools.partial(flax.linen.Conv, conv_general_dilated=...)``.
+ConvDef = Callable[..., nn.Module]
 
 # Monodepth2's fixed normalisation of [0, 1] images.
 _MEAN = 0.45
@@ -86,8 +93,8 @@ def max_pool_3x3_stride2(x):
     maximum, the first in row-major order when several tie (torch's rule; a NaN counts as the
     maximum and propagates). Why not reduce_window or a chain of ``jnp.maximum``: on XLA CPU
     their gradients (select-and-scatter over s32 index arrays; the max chain's selects,
-    recomputed per input element) are 5-6x slower than this rule on four parity planes for
-    fwd + bwd at (8, 96, 320, 64), one core (``benchmarks/bench_custom_grads.py``).
+    recomputed per input element) are several times slower than this rule on four parity
+    planes (``benchmarks/bench_custom_grads.py``; figures in docs/notes/issue-14-nets.md).
     """
     return _max_and_tap(x)[0]
 
@@ -109,18 +116,20 @@ def _batch_norm(train: bool, name: str, dtype: Any):
 
 
 class BasicBlock(nn.Module):
-    """torchvision's BasicBlock: two 3x3 convs with BN, identity or 1x1 projection shortcut."""
+    """torchvision's BasicBlock: two 3x3 convs with BN, identity or 1x1 projection shortcut.
+
+    (B, H, W, Ci) -> (B, H / strides, W / strides, ``features``); ``conv``: :data:`ConvDef`.
+    """
 
     features: int
     strides: int = 1
     dtype: Any = jnp.float32
-    conv_backend: str = "xla"
+    conv: ConvDef = nn.Conv
 
     @nn.compact
     def __call__(self, x, train: bool):
-        conv = lambda f, k, s, p, name: nn.Conv(  # noqa: E731
-            f, (k, k), strides=(s, s), padding=p, use_bias=False, dtype=self.dtype, name=name,
-            conv_general_dilated=conv_general_dilated_for(self.conv_backend)
+        conv = lambda f, k, s, p, name: self.conv(  # noqa: E731
+            f, (k, k), strides=(s, s), padding=p, use_bias=False, dtype=self.dtype, name=name
         )
         residual = x
         y = conv(self.features, 3, self.strides, ((1, 1), (1, 1)), "conv1")(x)
@@ -142,13 +151,14 @@ class ResNet18Encoder(nn.Module):
     ``dtype`` is the computation dtype (parameters stay float32).
     ``stage_sizes`` and ``width_divisor`` (channels // divisor) make the small
     networks the tests compile quickly; the defaults are ResNet18.
+    ``conv`` (:data:`ConvDef`) builds every convolution, passed down to the blocks.
     """
 
     num_input_channels: int = 3
     stage_sizes: Sequence[int] = (2, 2, 2, 2)
     width_divisor: int = 1
     dtype: Any = jnp.float32
-    conv_backend: str = "xla"
+    conv: ConvDef = nn.Conv
 
     @nn.compact
     def __call__(self, images, train: bool):
@@ -161,15 +171,15 @@ class ResNet18Encoder(nn.Module):
             raise ValueError(f"ResNet18Encoder: image height and width must be multiples of 32, got {images.shape[1:3]}")
         x = normalize_input(images).astype(self.dtype)
         widths = [c // self.width_divisor for c in ENCODER_CHANNELS]
-        x = nn.Conv(widths[0], (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False, dtype=self.dtype,
-                    name="conv1", conv_general_dilated=conv_general_dilated_for(self.conv_backend))(x)
+        x = self.conv(widths[0], (7, 7), strides=(2, 2), padding=((3, 3), (3, 3)), use_bias=False, dtype=self.dtype,
+                      name="conv1")(x)
         x = nn.relu(_batch_norm(train, "bn1", self.dtype)(x))
         features = [x]
         x = max_pool_3x3_stride2(x)
         for stage, (width, blocks) in enumerate(zip(widths[1:], self.stage_sizes)):
             for block in range(blocks):
                 strides = 2 if stage > 0 and block == 0 else 1
-                x = BasicBlock(width, strides, dtype=self.dtype, conv_backend=self.conv_backend,
+                x = BasicBlock(width, strides, dtype=self.dtype, conv=self.conv,
                                name=f"layer{stage + 1}_{block}")(x, train)
             features.append(x)
         return features

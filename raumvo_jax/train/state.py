@@ -18,7 +18,6 @@ import numpy as np
 import optax
 
 from raumvo_jax.nets import DepthNet, PoseNet
-from raumvo_jax.nets.conv import OneDNNUnavailable, check_conv_backend
 from raumvo_jax.nets.pose import POSE_OUTPUT_SCALE
 
 __all__ = ["TrainState", "create_train_state", "abstract_train_state", "make_models", "make_optimizer", "set_learning_rate",
@@ -46,33 +45,46 @@ def compute_dtype(model_config: dict):
 def conv_backend(model_config: dict) -> str:
     """The config's ``model.conv_backend`` ("xla", the default, or "onednn"), checked usable here.
 
-    "onednn" (:mod:`raumvo_jax.nets.conv`) is built now, so that a missing oneDNN or compiler
-    is one clear ValueError before any work starts; it needs ``model.dtype`` float32.
+    "xla": ``flax.linen.Conv`` as it is. "onednn": the optional CPU plugin
+    :mod:`raumvo_jax.nets.onednn` (oneDNN on CPU, XLA on other platforms), whose custom calls
+    are built now, so that a missing oneDNN or compiler is one clear ValueError before any work
+    starts; it needs ``model.dtype`` float32.
     """
+    names = ("xla", "onednn")
     name = model_config.get("conv_backend", "xla")
-    if name == "onednn" and compute_dtype(model_config) != jnp.float32:
-        raise ValueError(f"config model.conv_backend='onednn' needs model.dtype 'float32', "
-                         f"got {model_config.get('dtype')!r}")
-    try:
-        check_conv_backend(name)
-    except (ValueError, OneDNNUnavailable) as exc:
-        raise ValueError(f"config model.conv_backend={name!r}: {exc}") from exc
+    if name not in names:
+        raise ValueError(f"config model.conv_backend must be one of {list(names)}, got {name!r}")
+    if name == "onednn":
+        if compute_dtype(model_config) != jnp.float32:
+            raise ValueError(f"config model.conv_backend='onednn' needs model.dtype 'float32', "
+                             f"got {model_config.get('dtype')!r}")
+        from raumvo_jax.nets import onednn  # the plugin: imported only when chosen
+
+        try:
+            onednn.register()
+        except onednn.OneDNNUnavailable as exc:
+            raise ValueError(f"config model.conv_backend={name!r}: {exc}") from exc
     return name
 
 
 def make_models(model_config: dict, *, xla_convolutions: bool = False):
     """``(DepthNet, PoseNet)`` modules for a config's ``model`` section.
 
-    ``xla_convolutions``: XLA's convolutions whatever ``model.conv_backend`` says. The backend
-    changes no parameter and no value beyond float32 rounding, so shapes and inference of a run
-    trained with "onednn" need no oneDNN.
+    The one place where ``model.conv_backend`` becomes the networks' ``conv`` field: the
+    networks' default ``flax.linen.Conv`` for "xla", :data:`raumvo_jax.nets.onednn.OneDNNConv`
+    for "onednn". ``xla_convolutions``: XLA's convolutions whatever ``model.conv_backend`` says.
+    The convolution changes no parameter and no value beyond float32 rounding, so shapes and
+    inference of a run trained with "onednn" need no oneDNN.
     """
     dtype = compute_dtype(model_config)
-    backend = "xla" if xla_convolutions else conv_backend(model_config)
-    sizes = tuple(model_config.get("encoder_blocks", (2, 2, 2, 2)))
-    divisor = int(model_config.get("width_divisor", 1))
-    return (DepthNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor, conv_backend=backend),
-            PoseNet(dtype=dtype, stage_sizes=sizes, width_divisor=divisor, conv_backend=backend,
+    options = {"dtype": dtype, "stage_sizes": tuple(model_config.get("encoder_blocks", (2, 2, 2, 2))),
+               "width_divisor": int(model_config.get("width_divisor", 1))}
+    if not xla_convolutions and conv_backend(model_config) == "onednn":
+        from raumvo_jax.nets.onednn import OneDNNConv
+
+        options["conv"] = OneDNNConv
+    return (DepthNet(**options),
+            PoseNet(**options,
                     translation_scale=float(model_config.get("pose_translation_scale", POSE_OUTPUT_SCALE)),
                     rotation_scale=float(model_config.get("pose_rotation_scale", POSE_OUTPUT_SCALE))))
 

@@ -13,7 +13,8 @@ uses cannot load a half-written library.
 ``register()`` does all of that once per process and registers the three handlers (forward
 convolution, kernel gradient, input gradient) with ``jax.ffi.register_ffi_target(...,
 platform="cpu")`` as :data:`FORWARD_TARGET`, :data:`WEIGHT_GRAD_TARGET` and
-:data:`INPUT_GRAD_TARGET`; :class:`OneDNNUnavailable` says what is missing. Used by :mod:`raumvo_jax.nets.conv`.
+:data:`INPUT_GRAD_TARGET`; :class:`OneDNNUnavailable` says what is missing. Used by
+:mod:`raumvo_jax.nets.onednn._conv`.
 """
 
 from __future__ import annotations

@@ -1,29 +1,25 @@
 // XLA FFI handlers: a 2-D convolution (float32, NHWC / HWIO) and its two gradients through
-// oneDNN's convolution primitives on CPU. Built and loaded by raumvo_jax/nets/_onednn/__init__.py;
-// used by raumvo_jax/nets/conv.py.
+// oneDNN's convolution primitives on CPU. Built and loaded by raumvo_jax/nets/onednn/_build.py;
+// used by raumvo_jax/nets/onednn/_conv.py.
 //
-// Why: XLA CPU's kernel-gradient convolutions run at 13-47 GFLOP/s on the ResNet18 shapes of
-// raumvo-jax and its forward convolutions of the depth decoder at 12-54; oneDNN's at 40-150
-// (docs/notes/issue-7.md, benchmarks/bench_conv_onednn.py).
+// Why: on the ResNet18 shapes of raumvo-jax, oneDNN's forward convolutions and both gradients
+// are faster on CPU than XLA CPU's (measured in docs/notes/issue-7.md and issue-14-nets.md,
+// benchmarks/bench_conv_onednn.py); XLA's input gradient also transposes every kernel first.
 //
 //   RaumvoConvForward:     y  = conv(x, w)         x (N,H,W,Ci), w (KH,KW,Ci,Co) -> y (N,Ho,Wo,Co)
 //   RaumvoConvWeightGrad:  dw = d/dw <dy, conv>    x, dy (N,Ho,Wo,Co)            -> dw (KH,KW,Ci,Co)
 //   RaumvoConvInputGrad:   dx = d/dx <dy, conv>    dy, w                         -> dx (N,H,W,Ci)
-// The input gradient: oneDNN's is 1.1-1.2x XLA's on most of these shapes, 2.1-2.4x at stride 2
-// and on the 16-channel decoder layers, 0.8x on one (96 -> 32 at 1/2 scale); a whole step with
-// it is faster (docs/notes/issue-7.md, session 4), and XLA's also transposes every kernel first.
 // Attributes (int64): stride_h, stride_w and the zero padding of x, pad_top, pad_bottom,
 // pad_left, pad_right (>= 0, may be asymmetric). No dilation, one feature group.
 //
 // The forward pass and the input gradient take and give the data (x, y, dx, dy) in NHWC as XLA
 // holds it; oneDNN picks the kernel's layout (format_tag::any), and the kernel is reordered to it
 // and back. Why: with NHWC data oneDNN 3.2 runs its brgemm kernels with no reorder of the data,
-// faster than its blocked layouts (nChw16c) plus a reorder of each input and output per call
-// (forward 1.93 -> 1.60 s, input gradient 1.76 -> 1.47 s per training step, one core;
-// docs/notes/issue-7.md, session 4). The kernel gradient lets oneDNN pick the data layouts too:
-// its NHWC kernel gradient (jit:avx512_core) was faster still (2.53 -> 1.82 s) but corrupted the
-// heap with two OpenMP threads on small channel counts (tests/test_nets_conv.py's tiny network,
-// "double free or corruption"; fine with one thread), so it is not used.
+// which is faster than its blocked layouts (nChw16c) plus a reorder of each input and output per
+// call. The kernel gradient lets oneDNN pick the data layouts too: its NHWC kernel gradient
+// (jit:avx512_core) corrupted the heap with two OpenMP threads on small channel counts
+// (tests/test_nets_conv.py's tiny network, "double free or corruption"; fine with one thread),
+// so it must not be used.
 // A plan (primitive + reorders) is cached per kind, shape and attributes: creating one costs more
 // than a small convolution. oneDNN's threads follow OpenMP (OMP_NUM_THREADS, else the CPUs of the
 // process's affinity mask).

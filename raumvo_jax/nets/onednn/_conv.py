@@ -1,24 +1,19 @@
-"""Which library runs the networks' convolutions: XLA, or oneDNN on CPU.
+"""The oneDNN convolution: ``lax.conv_general_dilated``'s signature, run by oneDNN on CPU.
 
-``conv_general_dilated_for(backend)`` returns the ``conv_general_dilated`` that the networks
-hand to ``flax.linen.Conv``:
+:func:`conv_general_dilated_onednn` is the same convolution as ``lax.conv_general_dilated`` with
+a ``jax.custom_vjp``: on CPU the forward pass and both gradients are oneDNN's convolution
+primitives through XLA FFI custom calls; on any other platform all three are XLA's
+(``jax.lax.platform_dependent``, decided when lowering), so the same code runs on GPU. Why:
+XLA CPU's convolutions and their gradients are slower than oneDNN's on the networks' shapes
+(docs/notes/issue-7.md, docs/notes/issue-14-nets.md, benchmarks/bench_conv_onednn.py).
 
-- ``"xla"``: ``jax.lax.conv_general_dilated`` itself (the default; nothing changes).
-- ``"onednn"``: :func:`conv_general_dilated_onednn`, the same convolution with a
-  ``jax.custom_vjp``: on CPU the forward pass and both gradients are oneDNN's convolution
-  primitives through XLA FFI custom calls; on any other platform all three are XLA's
-  (``jax.lax.platform_dependent``), so the same code runs on GPU. Why: on the ResNet18
-  shapes XLA CPU's kernel gradients run at 13-47 GFLOP/s and its forward convolutions of the
-  depth decoder at 12-54, 1.3-5x and 3-4x slower than oneDNN's; its input gradients are
-  0.8-2.4x slower (docs/notes/issue-7.md, benchmarks/bench_conv_onednn.py). Needs the extra
-  ``raumvo-jax[onednn]`` and a C++ compiler (see
-  :mod:`raumvo_jax.nets._onednn`); float32, 2-D NHWC / HWIO / NHWC, no dilation, one
-  feature group, non-negative padding. Reverse mode only (``jax.grad`` / ``jax.vjp``; a
-  custom_vjp has no forward-mode rule), not differentiable twice. The values equal XLA's to
-  float32 rounding (another summation order), not bit for bit.
+Supported: float32, 2-D NHWC / HWIO / NHWC, no dilation, one feature group, non-negative
+padding; anything else is a ValueError at trace time. Reverse mode only (``jax.grad`` /
+``jax.vjp``; a custom_vjp has no forward-mode rule), not differentiable twice. The values equal
+XLA's to float32 rounding (another summation order), not bit for bit.
 
-:func:`conv_forward_onednn`, :func:`conv_weight_grad_onednn` and :func:`conv_input_grad_onednn` are
-the custom calls alone.
+:func:`conv_forward_onednn`, :func:`conv_weight_grad_onednn` and :func:`conv_input_grad_onednn`
+are the custom calls alone (CPU only).
 """
 
 from __future__ import annotations
@@ -30,33 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from raumvo_jax.nets._onednn import (FORWARD_TARGET, INPUT_GRAD_TARGET, WEIGHT_GRAD_TARGET, OneDNNUnavailable,
-                                     register)
+from raumvo_jax.nets.onednn._build import FORWARD_TARGET, INPUT_GRAD_TARGET, WEIGHT_GRAD_TARGET, register
 
-__all__ = ["CONV_BACKENDS", "conv_general_dilated_for", "conv_general_dilated_onednn", "conv_forward_onednn",
-           "conv_weight_grad_onednn", "conv_input_grad_onednn", "check_conv_backend", "OneDNNUnavailable"]
+__all__ = ["conv_general_dilated_onednn", "conv_forward_onednn", "conv_weight_grad_onednn", "conv_input_grad_onednn"]
 
-CONV_BACKENDS = ("xla", "onednn")
 _NHWC = ("NHWC", "HWIO", "NHWC")
-
-
-def check_conv_backend(backend: str) -> str:
-    """``backend`` if it is usable here; ValueError for an unknown name, OneDNNUnavailable (what is missing).
-
-    ``"onednn"`` builds and registers the custom calls now (seconds the first time on a
-    machine, cached after), so that a missing oneDNN or compiler is reported before work starts.
-    """
-    if backend not in CONV_BACKENDS:
-        raise ValueError(f"conv_backend must be one of {list(CONV_BACKENDS)}, got {backend!r}")
-    if backend == "onednn":
-        register()
-    return backend
-
-
-def conv_general_dilated_for(backend: str):
-    """The ``conv_general_dilated`` for ``flax.linen.Conv(conv_general_dilated=...)`` of ``backend``."""
-    check_conv_backend(backend)
-    return lax.conv_general_dilated if backend == "xla" else conv_general_dilated_onednn
 
 
 def _attributes(strides, padding):
@@ -124,7 +97,7 @@ def _check_supported(lhs, rhs, lhs_dilation, rhs_dilation, dimension_numbers, fe
         raise ValueError(f"{name}: feature_group_count and batch_group_count must be 1, "
                          f"got {feature_group_count}, {batch_group_count}")
     if lhs.dtype != jnp.float32 or rhs.dtype != jnp.float32 or preferred_element_type not in (None, jnp.float32):
-        raise ValueError(f"{name}: float32 only (use conv_backend='xla' for other dtypes), "
+        raise ValueError(f"{name}: float32 only (use XLA's convolution for other dtypes), "
                          f"got lhs {lhs.dtype}, rhs {rhs.dtype}, preferred_element_type {preferred_element_type}")
 
 
