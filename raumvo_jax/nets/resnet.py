@@ -5,10 +5,10 @@ max-pool, ((3, 3), (3, 3)) for the 7x7 stem) so that torchvision weights give
 the same features (``'SAME'`` pads (0, 1) on even sizes with stride 2).
 BatchNorm follows torchvision: eps 1e-5, momentum 0.1 (Flax momentum 0.9).
 Every module takes its convolution as a field ``conv`` (:data:`ConvDef`, flax's
-examples/imagenet ResNet convention), ``flax.linen.Conv`` by default, and passes it down to
-its submodules: the network's caller picks the library that computes the convolutions once
-(e.g. :data:`raumvo_jax.nets.onednn.OneDNNConv`, chosen by ``raumvo_jax.train.state.make_models``)
-and the parameters stay the same.
+examples/imagenet ResNet convention), ``flax.linen.Conv`` (XLA's) by default, and passes it
+down to its submodules, so that whoever builds a network chooses once which library computes
+all its convolutions (:data:`raumvo_jax.nets.onednn.OneDNNConv`: oneDNN on CPU). The
+parameters do not depend on that choice.
 
 ``ResNet18Encoder(num_input_channels)(x, train) -> [f0, ..., f4]`` returns
 Monodepth2's five feature maps: after the stem ReLU (64 ch, 1/2), after each
