@@ -11,7 +11,7 @@ Variants (``--variants``, comma separated), ``BASE[+XLA_FLAGS][@OVERRIDES]``:
                smoothness; auto-mask on as in Monodepth2 unless ``--no-automask``)
   bf16         model.dtype=bfloat16: bfloat16 convolutions, float32 parameters and losses
   onednn       float32 with model.conv_backend=onednn: forward convolutions and kernel
-               gradients by oneDNN (raumvo_jax.nets.conv; needs the extra raumvo-jax[onednn]);
+               gradients by oneDNN (raumvo_jax.nets.onednn; needs the extra raumvo-jax[onednn]);
                its threads follow OMP_NUM_THREADS (set it to 1 beside --threads 1)
   phase2       float32, phase 2: depth on all 3 frames, consistency, rotation loss with F2F
   f32+FLAGS    float32 with XLA_FLAGS=FLAGS, e.g. 'f32+--xla_cpu_use_onednn=true'
