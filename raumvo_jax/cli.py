@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "match": ("raumvo_jax.features._cli", "match consecutive frames of KITTI-layout sequences into a match cache"),
     "train": ("raumvo_jax.train._cli", "train the depth and pose networks (two phases: Simple-Mono-VO, RAUM-VO) from a config"),
     "odometry": ("raumvo_jax._odometry_cli", "run a checkpoint over sequences: trajectories (KITTI + TUM) and diagnostics"),
+    "depth": ("raumvo_jax._depth_cli", "run a checkpoint's depth network over images: depth maps, disparity pictures, errors against ground truth"),
     "evaluate": ("raumvo_jax.eval._cli", "KITTI odometry metrics (t_err, r_err, ATE, RPE), tables and plots of predicted trajectories"),
     "demo": ("raumvo_jax.demo", "the whole pipeline on a small synthetic world in minutes: table and plot"),
 }

@@ -11,7 +11,9 @@ from raumvo_jax.eval.depth import (
     DEPTH_ERRORS,
     crop_mask,
     depth_errors,
+    disparity_image,
     evaluate_depth_sequence,
+    format_depth_table,
     predict_depths,
     resize_depth,
 )
@@ -268,3 +270,30 @@ def test_evaluate_depth_sequence_refuses_counts_that_differ(num_gt, message):
     frames = np.full((3, 4, 6, 3), 0.5, np.float32)
     with pytest.raises(ValueError, match=message):
         evaluate_depth_sequence(_fake_network, frames, [np.ones((4, 6))] * num_gt)
+
+
+# ----------------------------------------------------------------------------- pictures and tables
+
+def test_disparity_image_is_monodepth2s_matplotlib_pipeline():
+    import matplotlib as mpl
+    from matplotlib import cm
+
+    rng = np.random.default_rng(6)
+    disp = rng.lognormal(-2.0, 0.8, (9, 14))
+    # test_simple.py: Normalize(vmin=min, vmax=95th percentile), magma, rgba[..., :3] * 255 as uint8
+    mapper = cm.ScalarMappable(norm=mpl.colors.Normalize(vmin=disp.min(), vmax=np.percentile(disp, 95)), cmap="magma")
+    reference = (mapper.to_rgba(disp)[:, :, :3] * 255).astype(np.uint8)
+    image = disparity_image(disp)
+    np.testing.assert_array_equal(image, reference)
+    assert image.dtype == np.uint8 and image.shape == (9, 14, 3)
+    flat = disparity_image(np.full((2, 3), 0.5))  # no range: the lowest colour, not NaN
+    np.testing.assert_array_equal(flat, disparity_image(np.zeros((2, 3))))
+
+
+def test_depth_table_has_a_row_per_sequence_and_scaling():
+    gt = _gt((3, 4, 5))
+    errors = {s: depth_errors(gt, 2 * gt, scaling=s) for s in ("median", "sequence_median")}
+    table = format_depth_table({"09": errors, "10": errors})
+    lines = table.strip().splitlines()
+    assert len(lines) == 6 and lines[0].startswith("| sequence | scaling | abs_rel | sq_rel |")
+    assert lines[2] == "| 09 | median | 0.000 | 0.000 | 0.000 | 0.000 | 1.000 | 1.000 | 1.000 | 0.500 | 0.000 | 3 |"

@@ -8,15 +8,31 @@ The API other stages call (stable; see ``docs/INTERFACES.md``, section Evaluatio
 - alignment: :data:`ALIGNMENTS`, :func:`align_trajectory`, :func:`umeyama`
 - metrics: :func:`evaluate_sequence`, :func:`evaluate_sequence_detailed`, :func:`evaluate`
   (the ``metrics.json`` dict)
+- depth: :func:`depth_errors` (Eigen et al.'s seven errors, Monodepth2's protocol), :func:`crop_mask`,
+  :func:`resize_depth`, :func:`predict_depths`, :func:`sequence_depth_errors`,
+  :func:`evaluate_depth_sequence`, :func:`disparity_image`, :func:`format_depth_table`
 - output: :func:`format_table`, :func:`write_tables`, :func:`plot_trajectories`,
   :func:`plot_segment_errors`, :func:`plot_rotation_errors`
 
-Everything is float64 numpy; poses are ``T_world_cam`` (N, 4, 4). The metric
+Everything is float64 numpy (depths: metres, 0 = no ground truth); poses are ``T_world_cam`` (N, 4, 4). The metric
 definitions and the subtleties found while reproducing the field's published
 numbers are in :mod:`raumvo_jax.eval.kitti_metrics`.
 """
 
 from raumvo_jax.eval.align import ALIGNMENTS, Similarity, align_trajectory, express_in_first, umeyama
+from raumvo_jax.eval.depth import (
+    CROPS,
+    DEPTH_ERRORS,
+    SCALINGS,
+    crop_mask,
+    depth_errors,
+    disparity_image,
+    evaluate_depth_sequence,
+    format_depth_table,
+    predict_depths,
+    resize_depth,
+    sequence_depth_errors,
+)
 from raumvo_jax.eval.kitti_metrics import (
     SEGMENT_LENGTHS,
     SEGMENT_STEP,
@@ -51,6 +67,17 @@ __all__ = [
     "align_trajectory",
     "express_in_first",
     "umeyama",
+    "CROPS",
+    "DEPTH_ERRORS",
+    "SCALINGS",
+    "crop_mask",
+    "depth_errors",
+    "disparity_image",
+    "evaluate_depth_sequence",
+    "format_depth_table",
+    "predict_depths",
+    "resize_depth",
+    "sequence_depth_errors",
     "SEGMENT_LENGTHS",
     "SEGMENT_STEP",
     "SequenceEvaluation",

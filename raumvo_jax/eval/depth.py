@@ -11,8 +11,12 @@ Public API
   ground truth's size as Monodepth2 does (its disparity resized, then inverted)
 - :func:`predict_depths` ``(predict_depth, frames, *, batch_size=8, progress=False)``: batched
   network depths, one (h, w) map per frame
+- :func:`sequence_depth_errors` ``(predictions, gt_depths, ...) -> {scaling: dict}``: a sequence's
+  errors from its predictions, streamed (generators welcome)
 - :func:`evaluate_depth_sequence` ``(predict_depth, frames, gt_depths, ...) -> dict``: one call
-  for reports: ``{scaling: depth_errors-dict}`` of a sequence
+  for reports: the network run over a sequence, ``{scaling: depth_errors-dict}``
+- :func:`disparity_image` ``(disparity (H, W)) -> (H, W, 3) uint8``: Monodepth2's magma picture
+- :func:`format_depth_table` ``({sequence: {scaling: dict}}) -> str``: a markdown table
 
 Protocol (Monodepth2's ``evaluate_depth.py``; Eigen, Puhrsch and Fergus, NIPS 2014)
 -----------------------------------------------------------------------------------
@@ -56,7 +60,7 @@ from collections.abc import Callable, Iterable
 import numpy as np
 
 __all__ = ["DEPTH_ERRORS", "SCALINGS", "CROPS", "depth_errors", "crop_mask", "resize_depth", "predict_depths",
-           "evaluate_depth_sequence"]
+           "sequence_depth_errors", "evaluate_depth_sequence", "disparity_image", "format_depth_table"]
 
 DEPTH_ERRORS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 SCALINGS = ("median", "sequence_median", "none")
@@ -233,39 +237,85 @@ def predict_depths(predict_depth: Callable, frames: Iterable, *, batch_size: int
             bar.close()
 
 
-def evaluate_depth_sequence(predict_depth: Callable, frames: Iterable, gt_depths: Iterable, *, batch_size: int = 8,
-                            scalings=("median", "sequence_median"), min_depth: float = 1e-3,
-                            max_depth: float = 80.0, crop: str | None = None, progress: bool = False,
-                            total: int | None = None) -> dict:
-    """The depth errors of one sequence, for reports: ``{scaling: dict of depth_errors}``.
+def sequence_depth_errors(predictions: Iterable, gt_depths: Iterable, *, scalings=("median", "sequence_median"),
+                          min_depth: float = 1e-3, max_depth: float = 80.0, crop: str | None = None) -> dict:
+    """The depth errors of one sequence from its predictions: ``{scaling: dict of depth_errors}``.
 
-    predict_depth: (B, h, w, 3) -> (B, h, w, 1) metres (``Model.predict_depth``); frames: the
-    sequence's (h, w, 3) float32 images in [0, 1] at the network's size; gt_depths: its (H, W)
-    ground-truth depths in metres, one per frame in the same order (0 = none; any size: each
-    prediction is brought to its ground truth's size with :func:`resize_depth`). Both may be
-    generators; only the kept pixels are held (the network runs once for all ``scalings``).
-    Raises a one-line ``ValueError`` when the two do not have the same number of items, or for
-    the errors :func:`depth_errors` raises.
+    predictions: one (h, w) depth map (metres, > 0) per frame; gt_depths: the (H, W) ground
+    truths in the same order (0 = none; any size: each prediction is brought to its ground
+    truth's size with :func:`resize_depth`). Both may be generators: only the kept pixels are
+    held, and every scaling is computed from the same pass. Raises a one-line ``ValueError``
+    when the two do not have the same number of items, or for the errors :func:`depth_errors`
+    raises.
     """
     for scaling in scalings:
         _check_options(min_depth, max_depth, scaling, crop)
     kept, skipped = [], []
     gt_iter = iter(gt_depths)
     n = 0
-    for n, depth in enumerate(predict_depths(predict_depth, frames, batch_size=batch_size, progress=progress,
-                                             total=total), start=1):
+    for n, depth in enumerate(predictions, start=1):
         gt = next(gt_iter, None)
         if gt is None:
-            raise ValueError(f"evaluate_depth_sequence: {n - 1} ground-truth depth maps for more frames")
+            raise ValueError(f"depth: {n - 1} ground-truth depth maps for more frames")
         gt = np.asarray(gt)
         if gt.ndim != 2:
-            raise ValueError(f"evaluate_depth_sequence: ground truth {n - 1} has shape {gt.shape}, expected (H, W)")
+            raise ValueError(f"depth: ground truth {n - 1} has shape {gt.shape}, expected (H, W)")
         d, p = _kept(gt, resize_depth(depth, (gt.shape[1], gt.shape[0])), n - 1, min_depth, max_depth, crop)
         if d.size:
             kept.append((n - 1, d, p))
         else:
             skipped.append(n - 1)
     if next(gt_iter, None) is not None:
-        raise ValueError(f"evaluate_depth_sequence: more ground-truth depth maps than the {n} frames")
+        raise ValueError(f"depth: more ground-truth depth maps than the {n} frames")
     return {s: _errors_from_kept(kept, skipped, min_depth=min_depth, max_depth=max_depth, scaling=s)
             for s in scalings}
+
+
+def evaluate_depth_sequence(predict_depth: Callable, frames: Iterable, gt_depths: Iterable, *, batch_size: int = 8,
+                            scalings=("median", "sequence_median"), min_depth: float = 1e-3,
+                            max_depth: float = 80.0, crop: str | None = None, progress: bool = False,
+                            total: int | None = None) -> dict:
+    """One call for reports: run the network over a sequence and score its depth.
+
+    predict_depth: (B, h, w, 3) -> (B, h, w, 1) metres (``Model.predict_depth``); frames: the
+    sequence's (h, w, 3) float32 images in [0, 1] at the network's size; gt_depths: its (H, W)
+    ground-truth depths in metres, one per frame (0 = none). Returns
+    ``{scaling: dict of depth_errors}`` (:func:`sequence_depth_errors` of
+    :func:`predict_depths`); the network runs once for all ``scalings``.
+    """
+    for scaling in scalings:  # refuse bad options before the network runs
+        _check_options(min_depth, max_depth, scaling, crop)
+    predictions = predict_depths(predict_depth, frames, batch_size=batch_size, progress=progress, total=total)
+    return sequence_depth_errors(predictions, gt_depths, scalings=scalings, min_depth=min_depth,
+                                 max_depth=max_depth, crop=crop)
+
+
+def disparity_image(disparity, *, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
+    """(H, W) disparity -> (H, W, 3) uint8 RGB, colour-mapped with magma as Monodepth2's
+    ``test_simple.py`` does: normalised from ``vmin`` (default: the minimum) to ``vmax`` (default:
+    the 95th percentile, so a few near pixels do not wash the map out), values above ``vmax``
+    saturate, ``(rgb * 255).astype(uint8)``. Give both to draw several maps on one scale."""
+    from matplotlib import colormaps
+
+    disparity = np.asarray(disparity, np.float64)
+    if disparity.ndim != 2 or not np.all(np.isfinite(disparity)):
+        raise ValueError(f"disparity_image: expected a finite (H, W) disparity, got shape {disparity.shape}")
+    lo = float(disparity.min()) if vmin is None else float(vmin)
+    hi = float(np.percentile(disparity, 95)) if vmax is None else float(vmax)
+    unit = np.clip((disparity - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.zeros_like(disparity)
+    return (colormaps["magma"](unit)[..., :3] * 255).astype(np.uint8)
+
+
+def format_depth_table(sequences: dict) -> str:
+    """Markdown table of ``{sequence: {scaling: dict of depth_errors}}``: one row per sequence and
+    scaling; the seven errors, the per-image ratios' median and spread, images used (3 decimals,
+    as Monodepth2 prints)."""
+    head = "| sequence | scaling | " + " | ".join(DEPTH_ERRORS) + " | scale (median) | scale std | images |"
+    rule = "| --- | --- |" + " ---: |" * (len(DEPTH_ERRORS) + 3)
+    rows = []
+    for name, by_scaling in sequences.items():
+        for scaling, e in by_scaling.items():
+            cells = [f"{e[k]:.3f}" for k in DEPTH_ERRORS] + [f"{e['scale_median']:.3f}", f"{e['scale_std']:.3f}",
+                                                            str(e["num_images"])]
+            rows.append(f"| {name} | {scaling} | " + " | ".join(cells) + " |")
+    return "\n".join([head, rule, *rows]) + "\n"

@@ -1,0 +1,179 @@
+"""``raumvo depth``: depth maps, disparity pictures and errors of a checkpoint; bad input refused with one line.
+
+The world and config are test_train_loop's fixtures (8 frames, 64x32, the smoke networks); the
+checkpoint is a freshly initialised state saved as a run folder (no training: the command only
+needs networks, and what it writes is checked against the model it loads).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import cv2
+import jax
+import numpy as np
+import pytest
+from test_train_loop import config, world  # noqa: F401  (fixtures shared with the training tests)
+
+from raumvo_jax import cli
+from raumvo_jax.eval import depth as D
+
+
+@pytest.fixture(scope="module")
+def run_dir(config, tmp_path_factory):  # noqa: F811
+    from raumvo_jax._atomic import atomic_write_json
+    from raumvo_jax.train.checkpoint import save_checkpoint
+    from raumvo_jax.train.state import create_train_state
+
+    run = tmp_path_factory.mktemp("run")
+    atomic_write_json(run / "config.json", config)
+    save_checkpoint(run, "raumvo", create_train_state(jax.random.key(0), config), {"epoch": 0})
+    return run
+
+
+@pytest.fixture(scope="module")
+def model(run_dir):
+    from raumvo_jax.train import load_model
+
+    return load_model(run_dir, "raumvo")
+
+
+def _run(capsys, *argv):
+    code = cli.main(["depth", *map(str, argv), "--no-progress"])
+    return code, capsys.readouterr().err
+
+
+def _expected_depths(model, images, size):
+    from raumvo_jax.odometry import network_frame
+
+    frames = np.stack([network_frame(im, model.image_size) for im in images])
+    return np.stack([D.resize_depth(d[..., 0], size) for d in np.asarray(model.predict_depth(frames))])
+
+
+def _sequence(world):  # noqa: F811
+    from raumvo_jax.data import open_kitti_sequence
+
+    return open_kitti_sequence(str(world), "00")
+
+
+def test_data_writes_depths_pictures_and_the_errors_of_both_scalings(world, run_dir, model, tmp_path, capsys):  # noqa: F811
+    out = tmp_path / "out"
+    code, err = _run(capsys, "--checkpoint", run_dir, "--data", world, "--seqs", "00", "--out", out,
+                     "--batch-size", 3)
+    assert code == 0, err
+    seq = _sequence(world)
+    images = [seq.image(i) for i in range(seq.num_frames)]
+    expected = _expected_depths(model, images, seq.image_size)
+    names = sorted(os.listdir(out / "00"))
+    assert names == sorted([f"{i:06d}.npy" for i in range(8)] + [f"{i:06d}_disp.png" for i in range(8)])
+    written = np.stack([np.load(out / "00" / f"{i:06d}.npy") for i in range(8)])
+    assert written.dtype == np.float32 and written.shape == (8, 32, 64)
+    np.testing.assert_allclose(written, expected, rtol=1e-5)
+    picture = cv2.imread(str(out / "00" / "000003_disp.png"))[..., ::-1]
+    np.testing.assert_array_equal(picture, D.disparity_image(1.0 / written[3]))
+
+    report = json.loads((out / "depth_metrics.json").read_text())
+    assert report["which"] == "raumvo" and set(report["sequences"]) == {"00"}
+    gt = np.stack([seq.depth(i) for i in range(8)])
+    for scaling in ("median", "sequence_median"):
+        ref = D.depth_errors(gt, written, scaling=scaling)
+        got = report["sequences"]["00"][scaling]
+        for k in D.DEPTH_ERRORS:
+            assert got[k] == pytest.approx(ref[k], rel=1e-6), (scaling, k)
+        assert got["num_images"] == 8
+    table = (out / "depth_metrics.md").read_text()
+    assert "| 00 | median |" in table and "| 00 | sequence_median |" in table
+    assert not [e for e in os.listdir(out) if e.startswith(".")]  # no temporary leftovers
+
+
+def test_images_at_another_size_with_a_gt_folder(world, run_dir, model, tmp_path, capsys):  # noqa: F811
+    seq = _sequence(world)
+    images, gts = tmp_path / "cam", tmp_path / "gt"
+    images.mkdir()
+    gts.mkdir()
+    big = []
+    for i in range(seq.num_frames):  # 128x64: the network's 64x32 predictions are resized up to these
+        im = cv2.resize(seq.image(i), (128, 64), interpolation=cv2.INTER_LINEAR)
+        big.append(im)
+        cv2.imwrite(str(images / f"f{i}.png"), im[..., ::-1])
+        np.save(gts / f"f{i}.npy", np.repeat(np.repeat(seq.depth(i), 2, axis=0), 2, axis=1))
+    out = tmp_path / "out"
+    code, err = _run(capsys, "--checkpoint", run_dir, "--images", images, "--gt", gts, "--out", out, "--crop", "garg")
+    assert code == 0, err
+    written = np.stack([np.load(out / "cam" / f"f{i}.npy") for i in range(seq.num_frames)])
+    assert written.shape == (8, 64, 128)
+    np.testing.assert_allclose(written, _expected_depths(model, big, (128, 64)), rtol=1e-5)
+    gt = np.stack([np.load(gts / f"f{i}.npy") for i in range(seq.num_frames)])
+    got = json.loads((out / "depth_metrics.json").read_text())["sequences"]["cam"]["median"]
+    assert got["abs_rel"] == pytest.approx(D.depth_errors(gt, written, crop="garg")["abs_rel"], rel=1e-6)
+
+
+def test_without_ground_truth_only_maps_are_written(world, run_dir, tmp_path, capsys):  # noqa: F811
+    images = tmp_path / "cam"
+    shutil.copytree(world / "sequences" / "00" / "image_2", images)
+    code, err = _run(capsys, "--checkpoint", run_dir, "--images", images, "--out", tmp_path / "out")
+    assert code == 0, err
+    assert sorted(os.listdir(tmp_path / "out")) == ["cam"] and len(os.listdir(tmp_path / "out" / "cam")) == 16
+
+
+def _gt_copy(world, tmp_path):  # noqa: F811
+    gts = tmp_path / "gt"
+    shutil.copytree(world / "sequences" / "00" / "depth", gts)
+    return gts
+
+
+@pytest.mark.parametrize("spoil, message", [
+    (lambda g: os.remove(g / "000004.npy"), "do not line up (no 000004.npy for frame 000004.png)"),
+    (lambda g: np.save(g / "000099.npy", np.ones((32, 64), np.float32)), "do not line up (000099.npy matches no"),
+    (lambda g: np.save(g / "000002.npy", np.ones((16, 64), np.float32)), "shape (16, 64)"),
+    (lambda g: [np.save(g / e, np.zeros((32, 64), np.float32)) for e in os.listdir(g)], "all invalid"),
+    (lambda g: np.save(g / "000001.npy", np.full((32, 64), np.nan, np.float32)), "NaN"),
+])
+def test_bad_ground_truth_is_one_line_and_nothing_is_written(world, run_dir, tmp_path, capsys, spoil, message):  # noqa: F811
+    gts = _gt_copy(world, tmp_path)
+    spoil(gts)
+    out = tmp_path / "out"
+    code, err = _run(capsys, "--checkpoint", run_dir, "--data", world, "--seqs", "00", "--gt", gts, "--out", out)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--seqs", "00", "00", "--gt", "GT"], "--gt holds the depths of one sequence"),
+    (["--seqs", "07"], "sequences/07"),
+    (["--seqs", "00", "--batch-size", "0"], "--batch-size"),
+    (["--seqs", "00", "--min-depth", "5", "--max-depth", "1"], "--min-depth"),
+    (["--seqs", "00", "--which", "simple_mono_vo"], "no 'simple_mono_vo' checkpoint"),
+])
+def test_bad_options_are_one_line(world, run_dir, tmp_path, capsys, extra, message):  # noqa: F811
+    extra = [str(_gt_copy(world, tmp_path)) if e == "GT" else e for e in extra]
+    out = tmp_path / "out"
+    code, err = _run(capsys, "--checkpoint", run_dir, "--data", world, *extra, "--out", out)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_a_checkpoint_that_is_not_a_run_is_one_line(world, tmp_path, capsys):  # noqa: F811
+    code, err = _run(capsys, "--checkpoint", tmp_path / "nope", "--data", world, "--seqs", "00", "--out", tmp_path / "o")
+    assert code == 2 and "checkpoint folder not found" in err
+
+
+def test_a_failure_midway_leaves_nothing_half_written(world, run_dir, tmp_path, capsys, monkeypatch):  # noqa: F811
+    out = tmp_path / "out"
+    (out / "00").mkdir(parents=True)
+    (out / "00" / "old.npy").write_bytes(b"kept")  # a previous run's output survives a failed one
+    calls = []
+    real = D.disparity_image
+
+    def failing(disparity, **kwargs):
+        calls.append(1)
+        if len(calls) == 5:
+            raise ValueError("disk full (simulated)")
+        return real(disparity, **kwargs)
+
+    monkeypatch.setattr(D, "disparity_image", failing)
+    code, err = _run(capsys, "--checkpoint", run_dir, "--data", world, "--seqs", "00", "--out", out)
+    assert code == 2 and "disk full" in err and len(calls) == 5
+    assert sorted(os.listdir(out)) == ["00"] and os.listdir(out / "00") == ["old.npy"]
