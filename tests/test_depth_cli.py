@@ -15,14 +15,18 @@ import cv2
 import jax
 import numpy as np
 import pytest
-from test_train_loop import config, world  # noqa: F401  (fixtures shared with the training tests)
+import test_train_loop
 
 from raumvo_jax import cli
 from raumvo_jax.eval import depth as D
 
+# the training tests' fixtures: their tiny world (8 frames, 64x32) and smoke config
+world = test_train_loop.world
+config = test_train_loop.config
+
 
 @pytest.fixture(scope="module")
-def run_dir(config, tmp_path_factory):  # noqa: F811
+def run_dir(config, tmp_path_factory):
     from raumvo_jax._atomic import atomic_write_json
     from raumvo_jax.train.checkpoint import save_checkpoint
     from raumvo_jax.train.state import create_train_state
@@ -52,13 +56,13 @@ def _expected_depths(model, images, size):
     return np.stack([D.resize_depth(d[..., 0], size) for d in np.asarray(model.predict_depth(frames))])
 
 
-def _sequence(world):  # noqa: F811
+def _sequence(world):
     from raumvo_jax.data import open_kitti_sequence
 
     return open_kitti_sequence(str(world), "00")
 
 
-def test_data_writes_depths_pictures_and_the_errors_of_both_scalings(world, run_dir, model, tmp_path, capsys):  # noqa: F811
+def test_data_writes_depths_pictures_and_the_errors_of_both_scalings(world, run_dir, model, tmp_path, capsys):
     out = tmp_path / "out"
     code, err = _run(capsys, "--checkpoint", run_dir, "--data", world, "--seqs", "00", "--out", out,
                      "--batch-size", 3)
@@ -88,7 +92,7 @@ def test_data_writes_depths_pictures_and_the_errors_of_both_scalings(world, run_
     assert not [e for e in os.listdir(out) if e.startswith(".")]  # no temporary leftovers
 
 
-def test_images_at_another_size_with_a_gt_folder(world, run_dir, model, tmp_path, capsys):  # noqa: F811
+def test_images_at_another_size_with_a_gt_folder(world, run_dir, model, tmp_path, capsys):
     seq = _sequence(world)
     images, gts = tmp_path / "cam", tmp_path / "gt"
     images.mkdir()
@@ -110,7 +114,7 @@ def test_images_at_another_size_with_a_gt_folder(world, run_dir, model, tmp_path
     assert got["abs_rel"] == pytest.approx(D.depth_errors(gt, written, crop="garg")["abs_rel"], rel=1e-6)
 
 
-def test_without_ground_truth_only_maps_are_written(world, run_dir, tmp_path, capsys):  # noqa: F811
+def test_without_ground_truth_only_maps_are_written(world, run_dir, tmp_path, capsys):
     images = tmp_path / "cam"
     shutil.copytree(world / "sequences" / "00" / "image_2", images)
     code, err = _run(capsys, "--checkpoint", run_dir, "--images", images, "--out", tmp_path / "out")
@@ -118,7 +122,7 @@ def test_without_ground_truth_only_maps_are_written(world, run_dir, tmp_path, ca
     assert sorted(os.listdir(tmp_path / "out")) == ["cam"] and len(os.listdir(tmp_path / "out" / "cam")) == 16
 
 
-def _gt_copy(world, tmp_path):  # noqa: F811
+def _gt_copy(world, tmp_path):
     gts = tmp_path / "gt"
     shutil.copytree(world / "sequences" / "00" / "depth", gts)
     return gts
@@ -131,7 +135,7 @@ def _gt_copy(world, tmp_path):  # noqa: F811
     (lambda g: [np.save(g / e, np.zeros((32, 64), np.float32)) for e in os.listdir(g)], "all invalid"),
     (lambda g: np.save(g / "000001.npy", np.full((32, 64), np.nan, np.float32)), "NaN"),
 ])
-def test_bad_ground_truth_is_one_line_and_nothing_is_written(world, run_dir, tmp_path, capsys, spoil, message):  # noqa: F811
+def test_bad_ground_truth_is_one_line_and_nothing_is_written(world, run_dir, tmp_path, capsys, spoil, message):
     gts = _gt_copy(world, tmp_path)
     spoil(gts)
     out = tmp_path / "out"
@@ -147,7 +151,7 @@ def test_bad_ground_truth_is_one_line_and_nothing_is_written(world, run_dir, tmp
     (["--seqs", "00", "--min-depth", "5", "--max-depth", "1"], "--min-depth"),
     (["--seqs", "00", "--which", "simple_mono_vo"], "no 'simple_mono_vo' checkpoint"),
 ])
-def test_bad_options_are_one_line(world, run_dir, tmp_path, capsys, extra, message):  # noqa: F811
+def test_bad_options_are_one_line(world, run_dir, tmp_path, capsys, extra, message):
     extra = [str(_gt_copy(world, tmp_path)) if e == "GT" else e for e in extra]
     out = tmp_path / "out"
     code, err = _run(capsys, "--checkpoint", run_dir, "--data", world, *extra, "--out", out)
@@ -155,12 +159,13 @@ def test_bad_options_are_one_line(world, run_dir, tmp_path, capsys, extra, messa
     assert not out.exists()
 
 
-def test_a_checkpoint_that_is_not_a_run_is_one_line(world, tmp_path, capsys):  # noqa: F811
-    code, err = _run(capsys, "--checkpoint", tmp_path / "nope", "--data", world, "--seqs", "00", "--out", tmp_path / "o")
+def test_a_checkpoint_that_is_not_a_run_is_one_line(world, tmp_path, capsys):
+    code, err = _run(capsys, "--checkpoint", tmp_path / "nope", "--data", world, "--seqs", "00",
+                     "--out", tmp_path / "o")
     assert code == 2 and "checkpoint folder not found" in err
 
 
-def test_a_failure_midway_leaves_nothing_half_written(world, run_dir, tmp_path, capsys, monkeypatch):  # noqa: F811
+def test_a_failure_midway_leaves_nothing_half_written(world, run_dir, tmp_path, capsys, monkeypatch):
     out = tmp_path / "out"
     (out / "00").mkdir(parents=True)
     (out / "00" / "old.npy").write_bytes(b"kept")  # a previous run's output survives a failed one

@@ -240,6 +240,8 @@ def test_predict_depths_batches_a_generator_and_keeps_the_order():
     out = list(predict_depths(net, (f for f in frames), batch_size=3))
     assert calls == [3, 3, 1] and len(out) == 7
     np.testing.assert_allclose(np.stack(out), 1.0 + 10.0 * frames[..., 0])
+    with pytest.raises(ValueError, match="'batch_size'"):  # refused at the call, before any frame is read
+        predict_depths(net, iter(()), batch_size=0)
 
 
 def test_evaluate_depth_sequence_is_depth_errors_of_the_resized_predictions():

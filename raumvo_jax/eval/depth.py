@@ -156,8 +156,9 @@ def depth_errors(gt, pred, *, min_depth: float = 1e-3, max_depth: float = 80.0, 
     ground truth. scaling: ``"median"`` | ``"sequence_median"`` | ``"none"``; crop: ``"garg"`` |
     ``"eigen"`` | None. Returns a dict: the seven errors (``abs_rel``, ``sq_rel``, ``rmse`` (m),
     ``rmse_log``, ``a1``, ``a2``, ``a3``; means over images), ``images`` (indices of the images used),
-    ``scales`` (the factor applied to each of them), ``scale_median``, ``scale_std``, ``num_images``, ``num_pixels``, ``skipped`` (indices
-    of images without ground truth), ``scaling``, ``min_depth``, ``max_depth``. Raises a one-line
+    ``scales`` (the factor applied to each of them), ``scale_median``, ``scale_std``, ``num_images``,
+    ``num_pixels``, ``skipped`` (indices of images without ground truth), ``scaling``,
+    ``min_depth``, ``max_depth``. Raises a one-line
     ``ValueError`` on shapes that differ, non-finite predictions, NaN ground truth, a prediction
     whose median is not positive, or ground truth with no valid pixel at all.
     """
@@ -208,6 +209,10 @@ def predict_depths(predict_depth: Callable, frames: Iterable, *, batch_size: int
     """
     if not (isinstance(batch_size, (int, np.integer)) and batch_size >= 1):
         raise ValueError(f"predict_depths: 'batch_size' must be a positive integer, got {batch_size!r}")
+    return _predict_batches(predict_depth, frames, int(batch_size), progress, total)
+
+
+def _predict_batches(predict_depth, frames, batch_size, progress, total):
     bar = None
     if progress:
         from tqdm.auto import tqdm
