@@ -4,16 +4,65 @@ A reader sees either the old file or the complete new one: the data goes to a te
 the same folder (same file system, so the rename is atomic), is flushed and fsynced, and only then
 ``os.replace``-d onto the final name. On any error the temporary file is removed and the error
 propagates.
+
+Permissions: the temporary file is created with ``os.open(..., O_CREAT | O_EXCL, 0o666)`` and a
+temporary folder with ``os.mkdir(..., 0o777)``, so the kernel applies the user's umask (and a
+folder's default ACL) exactly as for ``open(path, "w")`` / ``os.mkdir``: 0644 files and 0755
+folders under umask 022, 0664 / 0775 under 002. ``tempfile.mkstemp`` / ``mkdtemp`` would give
+0600 / 0700 whatever the umask. The umask is never read or set, so there is no window in which
+another thread creates a file under a temporary umask (``os.umask`` can only be read by setting it).
+
+OS errors (a parent that is a file, no write permission, a full disk) propagate as ``OSError``
+whose ``filename`` is the final path the caller asked for, never the temporary name, so
+``raumvo`` can print ``cannot write PATH: REASON``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
-import tempfile
+import secrets
 
-__all__ = ["atomic_path", "atomic_write_text", "atomic_write_json", "json_default"]
+__all__ = [
+    "atomic_path",
+    "atomic_write_text",
+    "atomic_write_json",
+    "json_default",
+    "make_temp_dir",
+    "first_non_finite",
+    "check_finite_json",
+]
+
+_TRIES = 100  # random 48-bit names: a collision even once is already improbable
+
+
+def _exclusive_new(folder: str, prefix: str, suffix: str, create) -> str:
+    """Create a new entry ``folder/prefix<random>suffix`` with ``create(name)``; returns its path.
+
+    ``create`` must fail with ``FileExistsError`` when the name is taken (``O_EXCL``, ``mkdir``).
+    """
+    for _ in range(_TRIES):
+        name = os.path.join(folder, f"{prefix}{secrets.token_hex(6)}{suffix}")
+        try:
+            create(name)
+        except FileExistsError:
+            continue
+        return name
+    raise FileExistsError(17, f"no free temporary name after {_TRIES} tries", os.path.join(folder, prefix))
+
+
+def _create_file(name: str) -> None:
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+    os.close(os.open(name, flags, 0o666))
+
+
+def _for_path(exc: OSError, path: str, temporary: str | None) -> OSError:
+    """``exc`` reported against ``path``: errors with no file name or on the temporary name."""
+    if exc.errno is None or exc.filename not in (None, temporary):
+        return exc
+    return OSError(exc.errno, exc.strerror, path)  # OSError(errno, ...) picks the subclass
 
 
 @contextlib.contextmanager
@@ -21,21 +70,40 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
     """Yield a temporary path beside ``path``; on normal exit it replaces ``path``.
 
     For writers that need a file name (``savefig``, ``np.savez``): write to the yielded path.
-    ``suffix`` lets such writers see the extension they expect. Creates the folder if needed.
+    ``suffix`` lets such writers see the extension they expect. Creates the folder if needed
+    (with the umask's mode, like ``os.makedirs``). The file ends with the mode ``open(path, "w")``
+    would give a new file.
     """
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=suffix, dir=folder)
-    os.close(fd)
+    tmp = None
     try:
+        tmp = _exclusive_new(folder, "." + os.path.basename(path) + ".", suffix, _create_file)
         yield tmp
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        raise _for_path(exc, path, tmp) from exc
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def make_temp_dir(path: str | os.PathLike) -> str:
+    """A new empty folder beside ``path`` (``.NAME.<random>``), for staging what becomes ``path``.
+
+    Created with ``os.mkdir(..., 0o777)``, so it carries the umask's mode and can be renamed onto
+    ``path`` as is. Creates the parent if needed. Errors name ``path``.
+    """
+    path = os.path.abspath(os.fspath(path))
+    parent = os.path.dirname(path)
+    try:
+        os.makedirs(parent, exist_ok=True)
+        return _exclusive_new(parent, "." + os.path.basename(path) + ".", "", lambda n: os.mkdir(n, 0o777))
+    except OSError as exc:
+        raise _for_path(exc, path, None) from exc
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -56,8 +124,46 @@ def json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
+def first_non_finite(obj, where: str = "") -> tuple[str, float] | None:
+    """``(key path, value)`` of the first NaN or infinity in nested dicts / lists / numpy values.
+
+    The key path reads like ``sequences.09.ate`` or ``per_length.100[2]``; None when all finite.
+    """
+    if isinstance(obj, dict):
+        for key, value in obj.items():
+            found = first_non_finite(value, f"{where}.{key}" if where else str(key))
+            if found:
+                return found
+        return None
+    if isinstance(obj, (list, tuple)):
+        for i, value in enumerate(obj):
+            found = first_non_finite(value, f"{where}[{i}]")
+            if found:
+                return found
+        return None
+    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):  # numpy scalars and arrays
+        return first_non_finite(obj.tolist(), where)
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return where or "(top level)", obj
+    return None
+
+
+def check_finite_json(obj, path: str | os.PathLike) -> None:
+    """Raise ``ValueError("cannot write PATH: non-finite value nan at KEY")`` if ``obj`` holds a
+    NaN or infinity (JSON has none; Python's ``NaN`` token is refused by other readers)."""
+    found = first_non_finite(obj)
+    if found:
+        raise ValueError(f"cannot write {os.fspath(path)}: non-finite value {found[1]} at {found[0]}")
+
+
 def atomic_write_json(path: str | os.PathLike, obj, **dump_kwargs) -> None:
     """Write ``obj`` as indented, key-sorted JSON (plus a newline) to ``path`` atomically;
-    numpy scalars and arrays are written as numbers and lists (:func:`json_default`)."""
+    numpy scalars and arrays are written as numbers and lists (:func:`json_default`).
+
+    With ``allow_nan=False`` a NaN or infinity raises :func:`check_finite_json`'s one-line
+    ``ValueError`` naming ``path`` and the key, and nothing is written.
+    """
     kwargs = {"indent": 2, "sort_keys": True, "default": json_default, **dump_kwargs}
+    if not kwargs.get("allow_nan", True):
+        check_finite_json(obj, path)
     atomic_write_text(path, json.dumps(obj, **kwargs) + "\n")
