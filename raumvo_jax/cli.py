@@ -2,6 +2,10 @@
 
 Errors caused by the input (missing files, malformed data, bad options) are
 printed as one line with exit code 2; set ``RAUMVO_DEBUG=1`` for the traceback.
+OS errors are one line too, built from ``errno`` and the file name
+(:func:`os_error_line`): ``raumvo CMD: error: cannot write PATH: REASON`` when
+PATH is the command's output (``--out``, ``--workdir``), inside it or one of its
+parent folders, else ``PATH: REASON``.
 
 Each subcommand lives beside the code it drives, in a module that defines
 ``add_arguments(parser)`` and ``run(args) -> int``; it is imported only when
@@ -11,6 +15,7 @@ that subcommand runs, so ``raumvo --help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import sys
@@ -30,6 +35,47 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 class UserError(Exception):
     """An error caused by the user's input: printed as one line, exit code 2."""
+
+
+# name -> the output paths of a parsed command line (what the command creates or writes into)
+OUTPUTS = {
+    "synth": lambda a: [a.out],
+    "match": lambda a: [a.out if a.out is not None else os.path.join(a.data, "matches")],
+    "train": lambda a: [a.workdir],
+    "odometry": lambda a: [a.out],
+    "evaluate": lambda a: [a.out],
+    "demo": lambda a: [a.out],
+}
+
+
+def _is_output(path: str, outputs) -> bool:
+    """Whether ``path`` is an output, lies inside one, or is a folder above one."""
+    path = os.path.abspath(os.fspath(path))
+    for out in outputs:
+        out = os.path.abspath(os.fspath(out))
+        if path == out or path.startswith(out.rstrip(os.sep) + os.sep) or out.startswith(path.rstrip(os.sep) + os.sep):
+            return True
+    return False
+
+
+def os_error_line(exc: OSError, outputs=()) -> str:
+    """One line for an ``OSError``: the path and the reason, no traceback.
+
+    ``outputs``: the command's output paths; an error on one of them (or inside, or above) reads
+    ``cannot write PATH: REASON``. Errors raised with a message of their own and no file name
+    (``FileNotFoundError("x.txt: no such file")``) print that message.
+    """
+    if exc.filename is None:
+        return str(exc)
+    reason = exc.strerror or str(exc)
+    path = os.fsdecode(exc.filename) if isinstance(exc.filename, bytes) else str(exc.filename)
+    if exc.errno == errno.EEXIST and os.path.exists(path) and not os.path.isdir(path):
+        reason = "exists and is not a folder"  # os.makedirs on a file: "File exists" says too little
+    if exc.filename2 is not None:
+        return f"cannot move {path} to {exc.filename2}: {reason}"
+    if _is_output(path, outputs):
+        return f"cannot write {path}: {reason}"
+    return f"{path}: {reason}"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,10 +103,14 @@ def main(argv: list[str] | None = None) -> int:
         args = sub.parse_args(argv[1:])
         try:
             return int(module.run(args) or 0)
-        except (UserError, FileNotFoundError, ValueError) as exc:
+        except (UserError, ValueError, OSError) as exc:
             if os.environ.get("RAUMVO_DEBUG"):
                 raise
-            print(f"raumvo {argv[0]}: error: {exc}", file=sys.stderr)
+            if isinstance(exc, OSError):
+                message = os_error_line(exc, [p for p in OUTPUTS[argv[0]](args) if p is not None])
+            else:
+                message = str(exc)
+            print(f"raumvo {argv[0]}: error: {message}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
             print(f"raumvo {argv[0]}: interrupted", file=sys.stderr)

@@ -1,7 +1,9 @@
 """``raumvo evaluate``: outputs, metrics.json shape, and bad input leaving OUT_DIR untouched."""
 
 import json
+import os
 import re
+import stat
 
 import pytest
 from eval_synthetic import drive, perturb
@@ -74,6 +76,8 @@ def _corrupt(path, line_no, new_line):
         (lambda g, p: (p / "04.txt").write_text(""), r"pred/04\.txt: empty file"),
         (lambda g, p: (p / "09.txt").write_text((p / "09.txt").read_text() * 2), r"pred/09\.txt: 300 poses, longer than the ground truth"),
         (lambda g, p: (g / "09.txt").unlink(), r"sequence 09: .*gt/09\.txt not found"),
+        (lambda g, p: _corrupt(p / "09.txt", 8, " ".join(["0"] * 12)), r"pred/09\.txt:8: rotation block is not a rotation \(det 0"),
+        (lambda g, p: _corrupt(g / "04.txt", 3, "-1 0 0 0 0 -1 0 0 0 0 -1 0"), r"gt/04\.txt:3: rotation block is not a rotation \(det -1"),
     ],
 )
 def test_bad_input_one_line_error_and_nothing_written(folders, capsys, damage, message):
@@ -102,3 +106,38 @@ def test_warnings_and_notices(folders, capsys):
     assert "warning:" in err and "2 of 120 pose(s) have a rotation block that is not a rotation" in err
     assert "note:" in err and "120 of the ground truth's 150 frames" in err
     assert json.loads((tmp_path / "out" / "metrics.json").read_text())["sequences"]["09"]["frames"] == 120
+
+
+def test_non_finite_metric_is_refused_naming_the_key(folders, capsys, monkeypatch):
+    """No NaN reaches metrics.json: the run stops before writing anything, naming the key."""
+    from raumvo_jax.eval import _cli as eval_cli
+
+    real = eval_cli.evaluate_sequence_detailed
+
+    def with_nan(*args, **kwargs):
+        ev = real(*args, **kwargs)
+        ev.metrics["rpe_rot"] = float("nan")
+        return ev
+
+    monkeypatch.setattr(eval_cli, "evaluate_sequence_detailed", with_nan)
+    tmp_path, gt_dir, pred_dir, _ = folders
+    assert _run(tmp_path, gt_dir, pred_dir, "--seqs", "09", "--no-plots") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"raumvo evaluate: error: cannot write {tmp_path / 'out' / 'metrics.json'}: non-finite value nan at sequences.09.rpe_rot"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["gt", "pred"]
+
+
+@pytest.mark.parametrize("mask, file_mode, dir_mode", [(0o022, 0o644, 0o755), (0o002, 0o664, 0o775)])
+def test_outputs_get_the_umask(folders, mask, file_mode, dir_mode):
+    """OUT_DIR (the renamed staging folder), its sub-folders and files: the umask's modes."""
+    tmp_path, gt_dir, pred_dir, _ = folders
+    old = os.umask(mask)
+    try:
+        assert _run(tmp_path, gt_dir, pred_dir, "--seqs", "09", "--no-plots") == 0
+    finally:
+        os.umask(old)
+    out = tmp_path / "out"
+    assert stat.S_IMODE(out.stat().st_mode) == dir_mode
+    for path in out.rglob("*"):
+        assert stat.S_IMODE(path.stat().st_mode) == (dir_mode if path.is_dir() else file_mode), path
+    assert {p.name for p in out.rglob("*")} >= {"metrics.json", "metrics.md", "trajectories", "09.txt", "09.tum"}

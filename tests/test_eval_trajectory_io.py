@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from raumvo_jax.eval import (
     PoseWarning,
+    check_rotations,
     motions_from_trajectory,
     read_kitti_poses,
     read_kitti_times,
@@ -114,10 +115,10 @@ def test_missing_file(tmp_path):
         read_kitti_poses(tmp_path / "nope.txt")
 
 
-def test_non_rotation_blocks_warn_with_count(tmp_path):
+def test_nearly_rotation_blocks_warn_with_count(tmp_path):
     poses = drive(20, seed=0)
-    poses[[3, 7, 8], 0, 0] *= 1.01  # det off by 1e-2
-    poses[12, :3, :3] *= -1.0  # a reflection: det -1
+    poses[[3, 7, 8], 0, 0] *= 1.01  # det off by 1e-2: above ROTATION_TOLERANCE, below the refusal
+    poses[12, :3, :3] *= 1.1  # max|R^T R - I| = 0.21 <= ROTATION_REJECT_TOLERANCE
     write_kitti_poses(tmp_path / "a.txt", poses)
     with pytest.warns(PoseWarning, match=r"a\.txt: 4 of 20 pose\(s\) have a rotation block that is not a rotation.*first at pose 3"):
         back = read_kitti_poses(tmp_path / "a.txt")
@@ -126,6 +127,39 @@ def test_non_rotation_blocks_warn_with_count(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         read_kitti_poses(tmp_path / "b.txt")
+
+
+def _with_block(block, rows=slice(5, 6)):
+    poses = drive(12, seed=1)
+    poses[rows, :3, :3] = block
+    return poses
+
+
+@pytest.mark.parametrize(
+    "poses, frames, why",
+    [
+        (_with_block(np.zeros((3, 3))), None, r"a\.txt:6: rotation block is not a rotation \(det 0 <= 0; 1 such"),
+        (_with_block(np.diag([1.0, 1.0, -1.0])), None, r"a\.txt:6: .*\(det -1 <= 0; 1 such"),  # a reflection
+        (_with_block(np.ones((3, 3)), slice(2, 5)), None, r"a\.txt:3: rotation block is not a rotation .*; 3 such"),  # singular
+        (_with_block(1.2 * np.eye(3)), None, r"a\.txt:6: .*max\|R\^T R - I\| = 0\.44 > 0\.25"),
+        # 13 columns: the line of the pose, not its frame index
+        (_with_block(np.zeros((3, 3))), np.arange(12) * 3 + 7, r"a\.txt:6: rotation block"),
+    ],
+)
+def test_non_rotation_blocks_are_refused_with_file_and_line(tmp_path, poses, frames, why):
+    write_kitti_poses(tmp_path / "a.txt", poses, frames=frames)
+    with pytest.raises(ValueError, match=why) as info:
+        read_kitti_trajectory(tmp_path / "a.txt")
+    assert "\n" not in str(info.value) and str(tmp_path / "a.txt") in str(info.value)
+    np.testing.assert_array_equal(read_kitti_trajectory(tmp_path / "a.txt", check=False).poses, poses)
+
+
+def test_check_rotations_refuses_non_finite_arrays():
+    poses = drive(4, seed=2)
+    poses[2, 1, 1] = np.nan
+    with pytest.raises(ValueError, match=r"traj:3: rotation block is not a rotation \(non-finite values"):
+        check_rotations(poses, "traj")
+    assert check_rotations(drive(4, seed=2), "traj") == 0
 
 
 def test_tum_errors(tmp_path):

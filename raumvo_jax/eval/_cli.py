@@ -4,8 +4,13 @@
 
 GT_DIR and PRED_DIR hold ``NN.txt`` KITTI pose files (12 columns, or 13 with a
 leading frame index). Every input is read and checked before anything is
-computed, and all outputs are written to a staging folder beside OUT_DIR and
-moved in at the end, so a failed run leaves OUT_DIR as it was. Writes:
+computed (a rotation block that is not a rotation is refused with its file
+and line, see :func:`raumvo_jax.eval.trajectory_io.check_rotations`), and all
+outputs are written to a staging folder beside OUT_DIR and moved in at the
+end, so a failed run leaves OUT_DIR as it was. Files and folders get the
+user's umask. An OS error on an output names the path inside OUT_DIR, never
+the staging name; a NaN or infinity in the metrics is refused before
+``metrics.json`` is written (JSON has no NaN), naming the key. Writes:
 
 - ``metrics.json`` (the :func:`raumvo_jax.eval.evaluate` dict),
 - ``metrics.md``, ``metrics.csv``, ``metrics.tex`` (Table 1 layout),
@@ -18,14 +23,13 @@ moved in at the end, so a failed run leaves OUT_DIR as it was. Writes:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import shutil
 import sys
-import tempfile
 import warnings
 
+from raumvo_jax._atomic import atomic_write_json, check_finite_json, make_temp_dir
 from raumvo_jax.cli import UserError
 from raumvo_jax.eval.align import ALIGNMENTS
 from raumvo_jax.eval.kitti_metrics import TRAIN_SEQUENCES, average_metrics, evaluate_sequence_detailed
@@ -113,9 +117,7 @@ def _load(args) -> dict:
 
 
 def _write_outputs(staging: str, metrics: dict, details: dict, loaded: dict, plots: bool) -> None:
-    with open(os.path.join(staging, "metrics.json"), "w", encoding="utf-8") as f:
-        json.dump(metrics, f, indent=2, allow_nan=False)
-        f.write("\n")
+    atomic_write_json(os.path.join(staging, "metrics.json"), metrics, sort_keys=False, allow_nan=False)
     write_tables(metrics, staging)
     os.makedirs(os.path.join(staging, "trajectories"))
     for name, ev in details.items():
@@ -154,6 +156,14 @@ def _move_into(staging: str, out_dir: str) -> None:
     shutil.rmtree(staging)
 
 
+def _in_out_dir(exc: OSError, staging: str, out_dir: str) -> OSError:
+    """``exc`` with a path inside the staging folder reported as the same path inside OUT_DIR."""
+    for name in (exc.filename, exc.filename2):
+        if exc.errno is not None and isinstance(name, str) and (name + os.sep).startswith(staging + os.sep):
+            return OSError(exc.errno, exc.strerror, out_dir + name[len(staging):])
+    return exc
+
+
 def run(args) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -176,12 +186,13 @@ def run(args) -> int:
         "total_avg": average_metrics(sequences, names),
     }
     out_dir = os.path.abspath(args.out)
-    parent = os.path.dirname(out_dir)
-    os.makedirs(parent, exist_ok=True)
-    staging = tempfile.mkdtemp(prefix="." + os.path.basename(out_dir) + ".", dir=parent)
+    check_finite_json(metrics, os.path.join(out_dir, "metrics.json"))  # before anything is written
+    staging = make_temp_dir(out_dir)
     try:
         _write_outputs(staging, metrics, details, loaded, plots=not args.no_plots)
         _move_into(staging, out_dir)
+    except OSError as exc:
+        raise _in_out_dir(exc, staging, out_dir) from exc
     finally:
         if os.path.exists(staging):
             shutil.rmtree(staging)

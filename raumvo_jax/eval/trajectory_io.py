@@ -9,7 +9,9 @@ Public API (stable)
 - :func:`write_tum_poses` ``(path, poses, timestamps)``
 - :func:`read_kitti_times` ``(path) -> (N,) float64 seconds``
 - :func:`trajectory_from_motions`, :func:`motions_from_trajectory`
-- :func:`check_rotations` ``(poses, name) -> int`` (warns with the count)
+- :func:`check_rotations` ``(poses, name, lines=None) -> int`` (refuses non-rotations, warns
+  with the count of nearly-rotations; tolerances :data:`ROTATION_TOLERANCE`,
+  :data:`ROTATION_REJECT_TOLERANCE`)
 - :class:`PoseWarning`, :class:`EvaluationNotice` (warning categories)
 
 Formats
@@ -58,10 +60,19 @@ __all__ = [
     "motions_from_trajectory",
     "check_rotations",
     "ROTATION_TOLERANCE",
+    "ROTATION_REJECT_TOLERANCE",
 ]
 
-#: A rotation block is accepted when ``|det R - 1| <= tol`` and ``max|R^T R - I| <= tol``.
+#: A rotation block is accepted silently when ``|det R - 1| <= tol`` and ``max|R^T R - I| <= tol``
+#: (files written with 4 or more significant digits pass).
 ROTATION_TOLERANCE = 1e-3
+
+#: A rotation block is refused (``ValueError`` naming the file and line) when ``det R <= 0`` (a
+#: zero block, a reflection, a singular matrix) or ``max|R^T R - I| > ROTATION_REJECT_TOLERANCE``
+#: (e.g. a scale outside about [0.87, 1.12] folded into R): such a block is not a noisy rotation,
+#: and the metrics of it are meaningless or NaN. Between the two tolerances a block is evaluated
+#: as given, with one :class:`PoseWarning`.
+ROTATION_REJECT_TOLERANCE = 0.25
 
 
 class PoseWarning(UserWarning):
@@ -139,14 +150,31 @@ def _read_rows(path, allowed: tuple[int, ...], comments: bool) -> tuple[np.ndarr
     return values, np.asarray(numbers)
 
 
-def check_rotations(poses, name: str, tolerance: float = ROTATION_TOLERANCE) -> int:
-    """Count poses whose rotation block is not a rotation; warn (:class:`PoseWarning`) if any.
+def check_rotations(poses, name: str, tolerance: float = ROTATION_TOLERANCE, lines=None) -> int:
+    """Refuse blocks that are not rotations; count (and warn about) those only nearly rotations.
 
-    poses: (N, 4, 4). A block fails when ``|det R - 1| > tolerance`` or
-    ``max |R^T R - I| > tolerance``. Returns the count; the poses are left as given.
+    poses: (N, 4, 4); name: the file, for messages; lines: (N,) 1-based line numbers of the poses
+    in that file (default: pose k is line k + 1). Raises ``ValueError("FILE:LINE: rotation block
+    is not a rotation (...)")`` at the first block with a non-finite value, ``det R <= 0`` or
+    ``max|R^T R - I| > ROTATION_REJECT_TOLERANCE``. A block with ``|det R - 1|`` or
+    ``max |R^T R - I|`` above ``tolerance`` gives one :class:`PoseWarning` with the count; those
+    poses are left as given. Returns the count.
     """
-    ortho, det = so3.orthonormality_error(np.asarray(poses)[..., :3, :3])
-    bad = (ortho > tolerance) | (det > tolerance)
+    R = np.asarray(poses, dtype=np.float64)[..., :3, :3]
+    lines = np.arange(1, R.shape[0] + 1) if lines is None else np.asarray(lines)
+    finite = np.isfinite(R).all(axis=(-2, -1))
+    safe = np.where(finite[:, None, None], R, np.eye(3))
+    ortho, _ = so3.orthonormality_error(safe)
+    det = np.linalg.det(safe)
+    refused = ~finite | (det <= 0.0) | (ortho > ROTATION_REJECT_TOLERANCE)
+    if refused.any():
+        k = int(np.argmax(refused))
+        why = ("non-finite values" if not finite[k]
+               else f"det {det[k]:.3g} <= 0" if det[k] <= 0.0
+               else f"max|R^T R - I| = {ortho[k]:.3g} > {ROTATION_REJECT_TOLERANCE:g}")
+        raise ValueError(f"{name}:{int(lines[k])}: rotation block is not a rotation ({why}; "
+                         f"{int(refused.sum())} such pose(s) in the file)")
+    bad = (ortho > tolerance) | (np.abs(det - 1.0) > tolerance)
     count = int(bad.sum())
     if count:
         first = int(np.argmax(bad))
@@ -171,8 +199,9 @@ def read_kitti_trajectory(path, *, check: bool = True) -> KittiTrajectory:
     """Read a KITTI pose file (12 or 13 columns).
 
     Returns ``KittiTrajectory(frames (N,) int64, poses (N, 4, 4) float64)``.
-    Rotation blocks that are not rotations give one :class:`PoseWarning` with
-    their count (``check=False`` skips the check).
+    Rotation blocks are checked by :func:`check_rotations`: one that is not a
+    rotation at all is a ``ValueError`` naming the file and line, nearly-rotations
+    give one :class:`PoseWarning` with their count (``check=False`` skips both).
     """
     path = os.fspath(path)
     values, numbers = _read_rows(path, (12, 13), comments=False)
@@ -194,7 +223,7 @@ def read_kitti_trajectory(path, *, check: bool = True) -> KittiTrajectory:
         frames = np.arange(values.shape[0], dtype=np.int64)
     poses = _poses_from_rows(values)
     if check:
-        check_rotations(poses, path)
+        check_rotations(poses, path, lines=numbers)
     return KittiTrajectory(frames, poses)
 
 
