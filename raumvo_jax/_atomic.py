@@ -38,10 +38,11 @@ __all__ = [
 _TRIES = 100  # random 48-bit names: a collision even once is already improbable
 
 
-def _exclusive_new(folder: str, prefix: str, suffix: str, create) -> str:
+def _exclusive_new(folder: str, prefix: str, suffix: str, create, report_as: str) -> str:
     """Create a new entry ``folder/prefix<random>suffix`` with ``create(name)``; returns its path.
 
-    ``create`` must fail with ``FileExistsError`` when the name is taken (``O_EXCL``, ``mkdir``).
+    ``create`` must fail with ``FileExistsError`` when the name is taken (``O_EXCL``, ``mkdir``);
+    its other OS errors are reported against ``report_as`` (the path the caller asked for).
     """
     for _ in range(_TRIES):
         name = os.path.join(folder, f"{prefix}{secrets.token_hex(6)}{suffix}")
@@ -49,8 +50,10 @@ def _exclusive_new(folder: str, prefix: str, suffix: str, create) -> str:
             create(name)
         except FileExistsError:
             continue
+        except OSError as exc:
+            raise _for_path(exc, report_as, name) from exc
         return name
-    raise FileExistsError(17, f"no free temporary name after {_TRIES} tries", os.path.join(folder, prefix))
+    raise FileExistsError(17, f"no free temporary name after {_TRIES} tries", report_as)
 
 
 def _create_file(name: str) -> None:
@@ -79,7 +82,7 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
     os.makedirs(folder, exist_ok=True)
     tmp = None
     try:
-        tmp = _exclusive_new(folder, "." + os.path.basename(path) + ".", suffix, _create_file)
+        tmp = _exclusive_new(folder, "." + os.path.basename(path) + ".", suffix, _create_file, path)
         yield tmp
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
@@ -95,15 +98,13 @@ def make_temp_dir(path: str | os.PathLike) -> str:
     """A new empty folder beside ``path`` (``.NAME.<random>``), for staging what becomes ``path``.
 
     Created with ``os.mkdir(..., 0o777)``, so it carries the umask's mode and can be renamed onto
-    ``path`` as is. Creates the parent if needed. Errors name ``path``.
+    ``path`` as is. Creates the parent if needed. Errors name ``path`` (or the parent folder in
+    the way), never the temporary name.
     """
     path = os.path.abspath(os.fspath(path))
     parent = os.path.dirname(path)
-    try:
-        os.makedirs(parent, exist_ok=True)
-        return _exclusive_new(parent, "." + os.path.basename(path) + ".", "", lambda n: os.mkdir(n, 0o777))
-    except OSError as exc:
-        raise _for_path(exc, path, None) from exc
+    os.makedirs(parent, exist_ok=True)
+    return _exclusive_new(parent, "." + os.path.basename(path) + ".", "", lambda n: os.mkdir(n, 0o777), path)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

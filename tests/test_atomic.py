@@ -9,12 +9,10 @@ from __future__ import annotations
 import json
 import os
 import stat
-import subprocess
-import sys
-import textwrap
 
 import numpy as np
 import pytest
+from _os_errors import NO_PERMISSIONS, permissions_enforced, run_with_file_size_limit
 
 from raumvo_jax._atomic import (
     atomic_path,
@@ -89,7 +87,7 @@ def test_parent_that_is_a_file(tmp_path):
     assert str(tmp_path / "f") in info.value.filename
 
 
-@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root ignores permission bits")
+@pytest.mark.skipif(not permissions_enforced(), reason=NO_PERMISSIONS)
 def test_folder_without_write_permission_names_the_output(tmp_path):
     folder = tmp_path / "ro"
     folder.mkdir()
@@ -105,38 +103,16 @@ def test_folder_without_write_permission_names_the_output(tmp_path):
         folder.chmod(0o755)
 
 
-# A full disk without privileges: RLIMIT_FSIZE makes a write past the limit fail with EFBIG, as
-# ENOSPC would (SIGXFSZ ignored so the write returns the error instead of killing the process).
-# In a child process, so the limit never touches the test process.
-FULL_DISK = textwrap.dedent(
-    """
-    import resource, signal, sys
-    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[1]), resource.RLIM_INFINITY))
-    sys.argv = sys.argv[1:]
-    """
-)
-
-
-def run_with_file_size_limit(limit: int, code: str, *args, cwd=None) -> subprocess.CompletedProcess:
-    """Run ``code`` in a fresh Python whose files cannot grow past ``limit`` bytes."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in [str(os.path.dirname(os.path.dirname(__file__))), os.environ.get("PYTHONPATH")] if p)}
-    return subprocess.run([sys.executable, "-c", FULL_DISK + code, str(limit), *map(str, args)],
-                          capture_output=True, text=True, env=env, cwd=cwd, timeout=300)
-
-
 def test_full_disk_names_the_output_and_leaves_the_old_file(tmp_path):
     path = tmp_path / "a.txt"
     path.write_text("old\n")
-    code = textwrap.dedent(
-        """
+    code = """
         from raumvo_jax._atomic import atomic_write_text
         try:
             atomic_write_text(sys.argv[1], "x" * 100000)
         except OSError as exc:
             print(type(exc).__name__, exc.errno, exc.filename)
-        """
-    )
+    """
     done = run_with_file_size_limit(1000, code, path)
     assert done.returncode == 0, done.stderr
     kind, number, name = done.stdout.split()

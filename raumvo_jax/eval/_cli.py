@@ -23,6 +23,7 @@ the staging name; a NaN or infinity in the metrics is refused before
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import re
 import shutil
@@ -145,14 +146,29 @@ def _write_outputs(staging: str, metrics: dict, details: dict, loaded: dict, plo
 
 
 def _move_into(staging: str, out_dir: str) -> None:
+    """Move every file of ``staging`` into ``out_dir`` (its sub-folders created), then drop staging.
+
+    Everything in the way (a folder where a file goes, a file where a folder goes) is found
+    before the first move, so such a failure leaves OUT_DIR as it was.
+    """
     if not os.path.exists(out_dir):
         os.replace(staging, out_dir)
         return
-    for root, _, files in os.walk(staging):
+    moves = []
+    for root, dirs, files in os.walk(staging):
         rel = os.path.relpath(root, staging)
-        os.makedirs(os.path.join(out_dir, rel), exist_ok=True)
+        for d in dirs:
+            target = os.path.normpath(os.path.join(out_dir, rel, d))
+            if os.path.exists(target) and not os.path.isdir(target):
+                raise NotADirectoryError(errno.ENOTDIR, "exists and is not a folder", target)
         for f in files:
-            os.replace(os.path.join(root, f), os.path.join(out_dir, rel, f))
+            target = os.path.normpath(os.path.join(out_dir, rel, f))
+            if os.path.isdir(target):
+                raise IsADirectoryError(errno.EISDIR, "is a folder", target)
+            moves.append((os.path.join(root, f), target))
+    for source, target in moves:
+        os.makedirs(os.path.dirname(target), exist_ok=True)
+        os.replace(source, target)
     shutil.rmtree(staging)
 
 

@@ -26,6 +26,7 @@ file is written to a temporary name and renamed, so it is never left corrupt.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import pathlib
@@ -255,6 +256,12 @@ def build_match_cache(root, sequence: str, matcher: Matcher, *, image_size=(640,
     identity = _identity(sequence, matcher.settings, image_size, stride, num_frames)
     out_dir = pathlib.Path(out_dir) if out_dir is not None else pathlib.Path(root) / "matches"
     final = out_dir / f"{sequence}.npz"
+    # before any work: outputs in the way are OS errors on the output's own path (not a
+    # temporary .partial name, not "match cache not found" for a folder called NN.npz)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, "exists and is not a folder", str(out_dir))
+    if final.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a folder, not a match cache file", str(final))
     if final.exists():
         meta, _ = _read_npz(final)
         diffs = _differences(meta, identity)
