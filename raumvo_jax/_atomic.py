@@ -33,6 +33,7 @@ __all__ = [
     "make_temp_dir",
     "first_non_finite",
     "check_finite_json",
+    "errors_name",
 ]
 
 _TRIES = 100  # random 48-bit names: a collision even once is already improbable
@@ -66,6 +67,19 @@ def _for_path(exc: OSError, path: str, temporary: str | None) -> OSError:
     if exc.errno is None or exc.filename not in (None, temporary):
         return exc
     return OSError(exc.errno, exc.strerror, path)  # OSError(errno, ...) picks the subclass
+
+
+@contextlib.contextmanager
+def errors_name(path: str | os.PathLike):
+    """Within the block, an ``OSError`` with an errno but no file name gets ``path`` as its name.
+
+    For writers whose errors lose the name (a buffered ``f.write`` that fails with ENOSPC or
+    EFBIG at flush, ``np.save``): ``cannot write PATH: No space left on device``.
+    """
+    try:
+        yield
+    except OSError as exc:
+        raise _for_path(exc, os.fspath(path), None) from exc
 
 
 @contextlib.contextmanager

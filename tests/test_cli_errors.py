@@ -102,12 +102,15 @@ def test_synth_poses_folder_that_is_a_file(tmp_path, capsys):
     _one_line(code, err, "synth", f"cannot write {tmp_path / 'd' / 'poses'}: exists and is not a folder")
 
 
-def test_synth_full_disk(tmp_path):
-    done = run_with_file_size_limit(600, CLI, "synth", "--out", tmp_path / "d", "--sequences", 1, "--frames", 3,
-                                    "--size", "16x16", "--quiet", "--workers", 1)
+@pytest.mark.parametrize("limit, where", [(600, "calib.txt"), (3000, "image_2/000000.png"), (7000, "depth/000000.npy")])
+def test_synth_full_disk(tmp_path, limit, where):
+    """600 bytes stop calib.txt (about 1.2 kB); 3000 the first 64x32 PNG (6.2 kB); 7000 its depth (8.3 kB)."""
+    done = run_with_file_size_limit(limit, CLI, "synth", "--out", tmp_path / "d", "--sequences", 1, "--frames", 3,
+                                    "--size", "64x32", "--quiet", "--workers", 1)
     err = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(err) == 1, done.stderr
-    assert err[0].startswith(f"raumvo synth: error: cannot write {tmp_path / 'd'}") and err[0].endswith(": File too large")
+    assert err[0].startswith(f"raumvo synth: error: cannot write {tmp_path / 'd' / 'sequences'}{os.sep}"), err[0]
+    assert err[0].endswith(f"{where}: File too large"), err[0]
 
 
 # ----------------------------------------------------------------------------- match
@@ -192,3 +195,21 @@ def test_demo_output_under_a_file(tmp_path, capsys):
     assert code == 2 and len(err) == 1, err
     assert err[0].startswith(f"raumvo demo: error: cannot write {tmp_path / 'f' / 'demo'}") and err[0].endswith(
         ": Not a directory")
+
+
+# ----------------------------------------------------------------------------- full disk, the rest
+
+@pytest.mark.parametrize("command", ["match", "train", "demo"])
+def test_full_disk_is_one_line_naming_a_path_in_the_output(world, tmp_path, command):
+    """200 bytes: the first file each command writes (a match chunk, config.json, calib.txt) fails."""
+    out = tmp_path / "out"
+    argv = {
+        "match": ["match", "--data", world, "--seqs", "00", "--image-size", 64, 32, "--out", out, "--no-progress"],
+        "train": ["train", "--config", SMOKE, "--data", world, "--workdir", out, "--no-progress"],
+        "demo": ["demo", "--out", out, "--no-progress"],
+    }[command]
+    done = run_with_file_size_limit(200, CLI, *argv)
+    err = [line for line in done.stderr.strip().splitlines() if not line.startswith("[")]  # demo's stage lines
+    assert done.returncode == 2 and len(err) == 1, done.stderr
+    assert err[0].startswith(f"raumvo {command}: error: cannot write {out}{os.sep}"), err[0]
+    assert err[0].endswith(": File too large"), err[0]

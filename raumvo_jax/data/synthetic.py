@@ -35,6 +35,7 @@ frame of the first camera (KITTI's convention).
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
@@ -44,7 +45,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from raumvo_jax._atomic import atomic_write_text
+from raumvo_jax._atomic import atomic_write_text, errors_name
 from raumvo_jax.data.textures import MATERIAL_INDEX, TextureAtlas, build_atlas, sample_atlas, wrap
 from raumvo_jax.geometry import camera, se3, so3
 
@@ -899,6 +900,27 @@ def _write_text(path: str, text: str) -> None:
     atomic_write_text(path, text)
 
 
+def _write_bytes(path: str, data) -> None:
+    """Write ``data`` with Python's file object, so a failed write is an ``OSError`` with errno and
+    path (``cv2.imwrite`` only returns False; ``np.save`` on a short write raises a bare OSError
+    "N requested and M written")."""
+    with errors_name(path), open(path, "wb") as f:
+        f.write(data)
+
+
+def _write_png(path: str, bgr8: np.ndarray, params) -> None:
+    ok, data = cv2.imencode(".png", bgr8, params)
+    if not ok:
+        raise ValueError(f"{path}: cv2 could not encode a {bgr8.shape} {bgr8.dtype} image as PNG")
+    _write_bytes(path, data.tobytes())
+
+
+def _write_npy(path: str, array: np.ndarray) -> None:
+    buf = io.BytesIO()
+    np.save(buf, array)
+    _write_bytes(path, buf.getbuffer())
+
+
 def view_synthesis_error(target_image, target_depth, source_image, source_depth, T_source_target, K):
     """Warp a rendered source frame into the target with exact depth and pose.
 
@@ -970,9 +992,8 @@ def write_sequence(root: str, index: int, num_frames: int, size, seed: int, atla
         image, depth = renderer.render(traj.T_world_cam[i])
         # image is in [0, 1]: scale, round and saturate to uint8 in one cv2 pass, then to BGR
         bgr8 = cv2.cvtColor(cv2.convertScaleAbs(image, alpha=255.0), cv2.COLOR_RGB2BGR)
-        if not cv2.imwrite(os.path.join(tmp, "image_2", f"{i:06d}.png"), bgr8, png):
-            raise OSError(f"could not write {os.path.join(tmp, 'image_2', f'{i:06d}.png')}")
-        np.save(os.path.join(tmp, "depth", f"{i:06d}.npy"), depth)
+        _write_png(os.path.join(tmp, "image_2", f"{i:06d}.png"), bgr8, png)
+        _write_npy(os.path.join(tmp, "depth", f"{i:06d}.npy"), depth)
         if progress is not None:
             progress(1)
     poses = traj.kitti_poses
