@@ -48,12 +48,21 @@ OUTPUTS = {
 }
 
 
+def _outputs(name: str, args) -> list:
+    """The output paths of ``raumvo NAME`` (empty if its arguments changed shape)."""
+    try:
+        return [p for p in OUTPUTS[name](args) if p is not None]
+    except AttributeError:
+        return []
+
+
 def _is_output(path: str, outputs) -> bool:
     """Whether ``path`` is an output, lies inside one, or is a folder above one."""
     path = os.path.abspath(os.fspath(path))
     for out in outputs:
         out = os.path.abspath(os.fspath(out))
-        if path == out or path.startswith(out.rstrip(os.sep) + os.sep) or out.startswith(path.rstrip(os.sep) + os.sep):
+        inside, above = path.startswith(out.rstrip(os.sep) + os.sep), out.startswith(path.rstrip(os.sep) + os.sep)
+        if path == out or inside or above:
             return True
     return False
 
@@ -107,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             if os.environ.get("RAUMVO_DEBUG"):
                 raise
             if isinstance(exc, OSError):
-                message = os_error_line(exc, [p for p in OUTPUTS[argv[0]](args) if p is not None])
+                message = os_error_line(exc, _outputs(argv[0], args))
             else:
                 message = str(exc)
             print(f"raumvo {argv[0]}: error: {message}", file=sys.stderr)

@@ -122,7 +122,8 @@ def test_match_outputs_in_the_way(world, tmp_path, capsys, case):
     out, expected = {
         "file": (tmp_path / "f", f"cannot write {tmp_path / 'f'}: exists and is not a folder"),
         "under_file": (tmp_path / "f" / "m", f"cannot write {tmp_path / 'f' / 'm'}"),
-        "npz_is_folder": (tmp_path / "dir", f"cannot write {tmp_path / 'dir' / '00.npz'}: is a folder, not a match cache file"),
+        "npz_is_folder": (tmp_path / "dir",
+                          f"cannot write {tmp_path / 'dir' / '00.npz'}: is a folder, not a match cache file"),
     }[case]
     code, err = _run(capsys, "match", "--data", world, "--seqs", "00", "--image-size", 64, 32, "--out", out,
                      "--no-progress")

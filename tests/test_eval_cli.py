@@ -76,8 +76,10 @@ def _corrupt(path, line_no, new_line):
         (lambda g, p: (p / "04.txt").write_text(""), r"pred/04\.txt: empty file"),
         (lambda g, p: (p / "09.txt").write_text((p / "09.txt").read_text() * 2), r"pred/09\.txt: 300 poses, longer than the ground truth"),
         (lambda g, p: (g / "09.txt").unlink(), r"sequence 09: .*gt/09\.txt not found"),
-        (lambda g, p: _corrupt(p / "09.txt", 8, " ".join(["0"] * 12)), r"pred/09\.txt:8: rotation block is not a rotation \(det 0"),
-        (lambda g, p: _corrupt(g / "04.txt", 3, "-1 0 0 0 0 -1 0 0 0 0 -1 0"), r"gt/04\.txt:3: rotation block is not a rotation \(det -1"),
+        (lambda g, p: _corrupt(p / "09.txt", 8, " ".join(["0"] * 12)),
+         r"pred/09\.txt:8: rotation block is not a rotation \(det 0"),
+        (lambda g, p: _corrupt(g / "04.txt", 3, "-1 0 0 0 0 -1 0 0 0 0 -1 0"),  # a reflection
+         r"gt/04\.txt:3: rotation block is not a rotation \(det -1"),
     ],
 )
 def test_bad_input_one_line_error_and_nothing_written(folders, capsys, damage, message):
@@ -123,7 +125,8 @@ def test_non_finite_metric_is_refused_naming_the_key(folders, capsys, monkeypatc
     tmp_path, gt_dir, pred_dir, _ = folders
     assert _run(tmp_path, gt_dir, pred_dir, "--seqs", "09", "--no-plots") == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1] == f"raumvo evaluate: error: cannot write {tmp_path / 'out' / 'metrics.json'}: non-finite value nan at sequences.09.rpe_rot"
+    metrics_json = tmp_path / "out" / "metrics.json"
+    assert err[-1] == f"raumvo evaluate: error: cannot write {metrics_json}: non-finite value nan at sequences.09.rpe_rot"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["gt", "pred"]
 
 

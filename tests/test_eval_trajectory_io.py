@@ -140,7 +140,8 @@ def _with_block(block, rows=slice(5, 6)):
     [
         (_with_block(np.zeros((3, 3))), None, r"a\.txt:6: rotation block is not a rotation \(det 0 <= 0; 1 such"),
         (_with_block(np.diag([1.0, 1.0, -1.0])), None, r"a\.txt:6: .*\(det -1 <= 0; 1 such"),  # a reflection
-        (_with_block(np.ones((3, 3)), slice(2, 5)), None, r"a\.txt:3: rotation block is not a rotation .*; 3 such"),  # singular
+        (_with_block(np.ones((3, 3)), slice(2, 5)), None,  # singular
+         r"a\.txt:3: rotation block is not a rotation .*; 3 such"),
         (_with_block(1.2 * np.eye(3)), None, r"a\.txt:6: .*max\|R\^T R - I\| = 0\.44 > 0\.25"),
         # 13 columns: the line of the pose, not its frame index
         (_with_block(np.zeros((3, 3))), np.arange(12) * 3 + 7, r"a\.txt:6: rotation block"),
