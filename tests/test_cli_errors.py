@@ -102,15 +102,34 @@ def test_synth_poses_folder_that_is_a_file(tmp_path, capsys):
     _one_line(code, err, "synth", f"cannot write {tmp_path / 'd' / 'poses'}: exists and is not a folder")
 
 
-@pytest.mark.parametrize("limit, where", [(600, "calib.txt"), (3000, "image_2/000000.png"), (7000, "depth/000000.npy")])
-def test_synth_full_disk(tmp_path, limit, where):
-    """600 bytes stop calib.txt (about 1.2 kB); 3000 the first 64x32 PNG (6.2 kB); 7000 its depth (8.3 kB)."""
-    done = run_with_file_size_limit(limit, CLI, "synth", "--out", tmp_path / "d", "--sequences", 1, "--frames", 3,
+def test_synth_full_disk(tmp_path):
+    """600 bytes stop calib.txt (about 1.2 kB), the first file of a sequence."""
+    done = run_with_file_size_limit(600, CLI, "synth", "--out", tmp_path / "d", "--sequences", 1, "--frames", 3,
                                     "--size", "64x32", "--quiet", "--workers", 1)
     err = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(err) == 1, done.stderr
     assert err[0].startswith(f"raumvo synth: error: cannot write {tmp_path / 'd' / 'sequences'}{os.sep}"), err[0]
-    assert err[0].endswith(f"{where}: File too large"), err[0]
+    assert err[0].endswith("calib.txt: File too large"), err[0]
+
+
+def test_synth_frame_writers_full_disk(tmp_path):
+    """The PNG (6.2 kB) and depth (8.3 kB) writers of a 64x32 frame, past a 3000-byte limit:
+    OSErrors with errno and path (cv2.imwrite gave only False, np.save a bare OSError)."""
+    code = """
+        import numpy as np
+        from raumvo_jax.data import synthetic
+        rng = np.random.default_rng(0)
+        for write, path, data in ((synthetic._write_png, sys.argv[1], [rng.integers(0, 255, (32, 64, 3), np.uint8),
+                                                                      synthetic._PNG_FAST]),
+                                  (synthetic._write_npy, sys.argv[2], [rng.random((32, 64), np.float32)])):
+            try:
+                write(path, *data)
+            except OSError as exc:
+                print(exc.errno, exc.filename)
+    """
+    done = run_with_file_size_limit(3000, code, tmp_path / "f.png", tmp_path / "f.npy")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["27", str(tmp_path / "f.png"), "27", str(tmp_path / "f.npy")]  # EFBIG
 
 
 # ----------------------------------------------------------------------------- match
