@@ -46,7 +46,8 @@ def main(argv=None) -> dict:
     import jax
 
     from raumvo_jax import data
-    from raumvo_jax.demo import match_world, prepare_world
+    from raumvo_jax.data import prepare_world
+    from raumvo_jax.features import match_world
 
     args = parse_args(argv)
     size = tuple(args.size)

@@ -35,8 +35,7 @@ if str(HERE) not in sys.path:
 import paper_numbers  # noqa: E402
 
 from raumvo_jax import odometry  # noqa: E402
-from raumvo_jax._atomic import atomic_write_json  # noqa: E402
-from raumvo_jax.odometry import atomic_write_text  # noqa: E402
+from raumvo_jax._atomic import atomic_write_json, atomic_write_text  # noqa: E402
 
 METRICS = paper_numbers.METRICS
 METRIC_LABELS = paper_numbers.METRIC_LABELS
@@ -422,7 +421,9 @@ def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkp
 def prepare_synthetic(work: pathlib.Path, world: dict, *, progress: bool = True, checkpoint=None,
                       need_checkpoint: bool = True) -> tuple[str, str | None]:
     """Render, match and (unless ``checkpoint`` is given) train once; reused from ``work``."""
-    from raumvo_jax.demo import match_world, prepare_world, train_small
+    from raumvo_jax.data import prepare_world
+    from raumvo_jax.demo import train_small  # the training config part belongs to helper cfg
+    from raumvo_jax.features import match_world
 
     root = work / "world"
     prepare_world(root, world["train"], world["test"], world["frames"], world["image_size"], world["seed"],

@@ -22,6 +22,18 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run from a checkout
 
 
+def _run_settings(config: dict, mode: str, f2f_robust: str | None):
+    """``OdometrySettings`` as the run trained: matches as its loader kept them (``data``), F2F as
+    its step solved (``f2f``), pairs per call ``eval.batch_size``; ``f2f_robust`` (None: the run's)."""
+    from raumvo_jax.odometry import OdometrySettings
+
+    data, f2f = config["data"], config["f2f"]
+    return OdometrySettings(mode=mode, batch_size=int(config["eval"]["batch_size"]),
+                            max_matches=int(data["max_matches"]), confidence_threshold=float(data["match_threshold"]),
+                            min_matches=int(f2f["min_matches"]), f2f_max_steps=int(f2f["max_steps"]),
+                            f2f_robust=f2f.get("robust") if f2f_robust is None else f2f_robust)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True)
@@ -74,8 +86,7 @@ def main(argv=None) -> int:
         per_seq, used = {}, []
         for seq in sequences:
             seq_mode = mode if seq.name in caches else "pose_net"
-            changes = {} if args.f2f_robust is None else {"f2f_robust": args.f2f_robust}
-            settings = odometry.OdometrySettings.from_training_config(model.config, mode=seq_mode, **changes)
+            settings = _run_settings(model.config, seq_mode, args.f2f_robust)
             result = odometry.run_sequence(seq, model, settings, match_cache=caches.get(seq.name), progress=False)
             per_seq[seq.name] = scores(seq, result.T_w_cam)
             if mode == "raumvo":

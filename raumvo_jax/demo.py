@@ -23,7 +23,7 @@ import pathlib
 import shutil
 import time
 
-from raumvo_jax._atomic import atomic_write_json
+from raumvo_jax._atomic import atomic_write_json, atomic_write_text
 from raumvo_jax.cli import UserError
 
 # The demo's world and training: small enough for about 10 minutes on a 2-core CPU.
@@ -86,6 +86,8 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], train_minutes: 
              progress: bool = True, train_overrides=()) -> dict:
     """The five stages; returns {"paths": {...}, "metrics": {...}, "table": markdown}."""
     from raumvo_jax import data, eval as rv_eval, odometry
+    from raumvo_jax.data import prepare_world
+    from raumvo_jax.features import match_world
 
     out = pathlib.Path(out)
     world = out / "world"
@@ -143,7 +145,7 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], train_minutes: 
             f"sequence is shorter.")
     table = f"## raumvo demo: synthetic sequence {test_name}\n\n" + "\n".join(sections) + "\n" + note + "\n"
     table_path = out / "table.md"
-    odometry.atomic_write_text(table_path, table)
+    atomic_write_text(table_path, table)
     metrics_path = out / "metrics.json"
     atomic_write_json(metrics_path, {"sequence": test_name, "metrics": metrics, "timings_s": timings}, sort_keys=False)
     plot_path = rv_eval.plot_trajectories(reference, aligned, out / "trajectories.png",
@@ -169,35 +171,6 @@ def _use_compilation_cache(path: pathlib.Path) -> None:
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
-def prepare_world(root, train, test, frames: int, size, seed: int, progress: bool = True) -> dict:
-    """Render (or reuse) a synthetic world: sequences ``train + test`` (indices) of ``frames``
-    frames at ``size`` (W, H), KITTI layout under ``root``; returns its ``synth.json``."""
-    from raumvo_jax import data
-
-    root = pathlib.Path(root)
-    indices = [int(i) for i in list(train) + list(test)]
-    manifest_path = root / "synth.json"
-    if manifest_path.exists():
-        manifest = json.loads(manifest_path.read_text())
-        have = sorted(int(s["sequence"]) for s in manifest.get("sequences", []))
-        if (manifest.get("frames") == frames and list(manifest.get("size", [])) == list(size)
-                and manifest.get("seed") == seed and have == sorted(indices)):
-            print("      reusing", root)
-            return manifest
-    if root.exists():
-        shutil.rmtree(root)
-    return data.synthesize(str(root), sequences=indices, num_frames=frames, size=tuple(size), seed=seed,
-                           train=[f"{i:02d}" for i in train], test=[f"{i:02d}" for i in test], progress=progress)
-
-
-def match_world(root, names, size, matcher: str = "sift", progress: bool = True) -> list[str]:
-    """Match caches ``root/matches/NN.npz`` of the named sequences (an up-to-date one is kept)."""
-    from raumvo_jax.features import build_match_cache, get_matcher
-
-    m = get_matcher(matcher)
-    return [str(build_match_cache(str(root), name, m, image_size=tuple(size), progress=progress)) for name in names]
 
 
 def train_small(root, workdir, train_names, config_path, *, overrides=(), image_size=None, steps: int | None = None,

@@ -1,4 +1,5 @@
-"""Odometry core: chaining, selection and fallbacks, padding, batching, atomic writes."""
+"""Odometry core: chaining, selection and fallbacks, padding, batching, the estimators and their
+registry, atomic writes."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 
 from raumvo_jax import odometry
+from raumvo_jax._atomic import atomic_write_text
 from raumvo_jax.features import Matches
 from raumvo_jax.geometry import camera, se3, so3
 
@@ -193,7 +195,8 @@ def test_raumvo_mode_starts_f2f_as_asked_and_falls_back_where_it_fails(init):
     solver = _RecordingSolver(R_f2f, fail={2})
     settings = odometry.OdometrySettings(mode="raumvo", f2f_init=init, batch_size=4, max_matches=16, min_matches=8)
     res = odometry.run_odometry("s", 7, _painted_frames(7, []), oracle, settings, K=np.eye(3),
-                                pair_matches=_index_matches(10), f2f_solver=solver)
+                                pair_matches=_index_matches(10),
+                                estimators={"f2f": odometry.F2F.from_settings(settings, solve=solver)})
     T_pn = np.asarray(se3.from_pose_vector(oracle.vectors.astype(np.float64)))
     assert list(res.diagnostics.rotation_source) == ["f2f", "f2f", "pose_net", "f2f", "f2f", "f2f"]
     assert res.counts["rotation_source"] == {"f2f": 5, "pose_net": 1}
@@ -221,21 +224,22 @@ def test_pairs_with_too_few_matches_use_the_pose_network():
     solver = _RecordingSolver(_random_motions(rng, 3)[:, :3, :3], fail=())
     settings = odometry.OdometrySettings(mode="raumvo", batch_size=2, max_matches=8, min_matches=8)
     res = odometry.run_odometry("s", 4, _painted_frames(4, []), _IndexOracle(T_w), settings, K=np.eye(3),
-                                pair_matches=_index_matches(5), f2f_solver=solver)
+                                pair_matches=_index_matches(5),
+                                estimators={"f2f": odometry.F2F.from_settings(settings, solve=solver)})
     assert list(res.diagnostics.rotation_source) == ["pose_net"] * 3
     assert not res.diagnostics.f2f_success.any()
 
 
 def test_atomic_write_leaves_old_file_when_interrupted(tmp_path, monkeypatch):
     path = tmp_path / "09.diagnostics.csv"
-    odometry.atomic_write_text(path, "old\n")
+    atomic_write_text(path, "old\n")
 
     def crash(src, dst):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(os, "replace", crash)
     with pytest.raises(KeyboardInterrupt):
-        odometry.atomic_write_text(path, "new\n")
+        atomic_write_text(path, "new\n")
     assert path.read_text() == "old\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["09.diagnostics.csv"]
 
@@ -248,7 +252,7 @@ def test_diagnostics_round_trip_through_csv(tmp_path):
     d.f2f_steps[:] = [5, -1, 9]
     d.rotation_source[:] = ["f2f", "pose_net", "f2f"]
     path = tmp_path / "x.csv"
-    odometry.atomic_write_text(path, d.to_csv())
+    atomic_write_text(path, d.to_csv())
     back = odometry.load_diagnostics(path)
     np.testing.assert_array_equal(back.matches_used, d.matches_used)
     np.testing.assert_array_equal(back.f2f_success, d.f2f_success)
@@ -353,8 +357,10 @@ def test_depth_modes_combine_the_estimates_as_the_paper_and_fall_back(mode):
     solver = _Solver(R_f2f, fail={1})
     settings = odometry.OdometrySettings(mode=mode, batch_size=2, max_matches=16, min_matches=8)
     res = odometry.run_odometry("s", 6, _painted_frames(6, []), oracle, settings, K=np.eye(3),
-                                pair_matches=_index_matches(10), predict_depth=_painted_depth, f2f_solver=solver,
-                                pnp_solver=pnp, scale_aligner=scale, essential_solver=essential)
+                                pair_matches=_index_matches(10), predict_depth=_painted_depth,
+                                estimators={"f2f": odometry.F2F.from_settings(settings, solve=solver),
+                                            "pnp": odometry.PnP(solve=pnp),
+                                            "scale": odometry.ScaleAlignment(align=scale, essential=essential)})
     d = res.diagnostics
     # the depth handed to PnP / the alignment is the one of frame a of the pair
     assert all(p == depth for p, depth in seen_depth)
@@ -446,3 +452,29 @@ def test_robust_f2f_setting_reaches_the_solve_and_resists_outliers():
         errors[robust] = synthetic.rotation_error_deg(res.T_rel[:, :3, :3], scenes.R_a_b)
     assert np.all(errors["consensus"] < 0.2), errors
     assert np.median(errors[None]) > 3 * np.median(errors["consensus"]), errors
+
+
+def test_every_mode_is_a_pair_of_registered_sources_with_the_inputs_the_paper_names():
+    assert set(odometry.MODES) == set(odometry.MODE_SOURCES)
+    for mode, sources in odometry.MODE_SOURCES.items():
+        settings = odometry.OdometrySettings(mode=mode)
+        built = odometry.estimators_for(settings)
+        assert set(built) == {s for s in sources if s != "pose_net"}
+        for source, estimator in built.items():
+            assert callable(estimator) and estimator.needs == odometry.SOURCE_NEEDS[source]
+    # the paper's modes: all but Simple-Mono-VO use matches; PnP and the scale alignment need depth
+    assert odometry.MODES_NEEDING_MATCHES == {"raumvo", "pnp", "f2f_pnp", "scale_aligned"}
+    assert odometry.MODES_NEEDING_DEPTH == {"pnp", "f2f_pnp", "scale_aligned"}
+    assert odometry.MODES_USING_F2F == {"raumvo", "f2f_pnp", "scale_aligned"}
+    essential = odometry.OdometrySettings(mode="scale_aligned", scale_source="essential")
+    assert odometry.ScaleAlignment.from_settings(essential).name == "essential"
+
+
+def test_unknown_estimator_source_is_refused_before_work():
+    reads = []
+    with pytest.raises(ValueError, match="unknown estimator source.*'ff2'"):
+        oracle = _IndexOracle(_trajectory(np.random.default_rng(13), 3))
+        odometry.run_odometry("x", 3, _painted_frames(3, reads), oracle,
+                              odometry.OdometrySettings(mode="raumvo"), K=np.eye(3),
+                              pair_matches=lambda i: Matches.empty(), estimators={"ff2": object()})
+    assert reads == []

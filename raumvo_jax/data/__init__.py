@@ -21,6 +21,7 @@ from raumvo_jax.data.synthetic import (
     kitti_like_intrinsics,
     make_city,
     make_trajectory,
+    prepare_world,
     synthesize,
 )
 
@@ -52,4 +53,5 @@ __all__ = [
     "make_trajectory",
     "kitti_like_intrinsics",
     "synthesize",
+    "prepare_world",
 ]

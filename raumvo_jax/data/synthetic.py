@@ -1093,3 +1093,27 @@ def _synthesize_parallel(root, indices, num_frames, size, seed, noise_std, worke
             if bar is not None:
                 bar.update(n)
     return [f.result() for f in futures]
+
+
+def prepare_world(root, train, test, frames: int, size, seed: int, progress: bool = True) -> dict:
+    """Render (or reuse) a synthetic world: sequences ``train + test`` (indices) of ``frames``
+    frames at ``size`` (W, H), KITTI layout under ``root``; returns its ``synth.json``.
+
+    A world already at ``root`` with the same frames, size, seed and sequences is reused (the
+    demo and the experiment scripts share one); any other is replaced.
+    """
+    root = os.fspath(root)
+    indices = [int(i) for i in list(train) + list(test)]
+    manifest_path = os.path.join(root, "synth.json")
+    if os.path.exists(manifest_path):
+        with open(manifest_path) as f:
+            manifest = json.load(f)
+        have = sorted(int(s["sequence"]) for s in manifest.get("sequences", []))
+        if (manifest.get("frames") == frames and list(manifest.get("size", [])) == list(size)
+                and manifest.get("seed") == seed and have == sorted(indices)):
+            print("      reusing", root)
+            return manifest
+    if os.path.exists(root):
+        shutil.rmtree(root)
+    return synthesize(root, sequences=indices, num_frames=frames, size=tuple(size), seed=seed,
+                      train=[f"{i:02d}" for i in train], test=[f"{i:02d}" for i in test], progress=progress)

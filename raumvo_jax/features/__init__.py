@@ -18,7 +18,7 @@ from raumvo_jax.features._api import (
     match_pair,
 )
 from raumvo_jax.features._types import Matches
-from raumvo_jax.features.cache import MatchCache, build_match_cache, default_cache_path, load_match_cache
+from raumvo_jax.features.cache import MatchCache, build_match_cache, default_cache_path, load_match_cache, match_world
 
 __all__ = [
     "Matches",
@@ -32,4 +32,5 @@ __all__ = [
     "build_match_cache",
     "load_match_cache",
     "default_cache_path",
+    "match_world",
 ]

@@ -316,3 +316,12 @@ def build_match_cache(root, sequence: str, matcher: Matcher, *, image_size=(640,
     except OSError:
         pass
     return final
+
+
+def match_world(root, names, size, matcher: str = "sift", progress: bool = True) -> list[str]:
+    """Match caches ``root/matches/NN.npz`` of the named sequences at ``size`` (W, H) with the
+    named matcher (an up-to-date cache is kept); returns their paths."""
+    from raumvo_jax.features._api import get_matcher
+
+    m = get_matcher(matcher)
+    return [str(build_match_cache(str(root), name, m, image_size=tuple(size), progress=progress)) for name in names]
