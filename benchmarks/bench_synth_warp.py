@@ -24,6 +24,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from raumvo_jax.data import synthetic as syn  # noqa: E402
 from raumvo_jax.data.textures import build_atlas  # noqa: E402
 from raumvo_jax.geometry import se3  # noqa: E402
+from raumvo_jax.warping import view_synthesis_error  # noqa: E402
 
 
 def main() -> int:
@@ -44,7 +45,7 @@ def main() -> int:
         It, Dt = r.render(traj.T_world_cam[t])
         Is, Ds = r.render(traj.T_world_cam[t + 1])
         T_s_t = se3.relative(traj.T_world_cam[t + 1], traj.T_world_cam[t])
-        err, valid, visible = syn.view_synthesis_error(It, Dt, Is, Ds, T_s_t, K)
+        err, valid, visible = view_synthesis_error(It, Dt, Is, Ds, T_s_t, K)
         rows.append({"t": t, "speed_mps": float(traj.speed[t]), "visible_fraction": float(visible.mean()),
                      "mae_visible": float(err[visible].mean()), "p99_visible": float(np.percentile(err[visible], 99)),
                      "mae_valid": float(err[valid].mean())})

@@ -17,7 +17,7 @@ import argparse
 import os
 
 from raumvo_jax import odometry
-from raumvo_jax.cli import UserError
+from raumvo_jax._errors import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

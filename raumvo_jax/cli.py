@@ -15,6 +15,7 @@ import importlib
 import os
 import sys
 
+from raumvo_jax._errors import UserError  # noqa: F401  (re-exported: raumvo_jax.cli.UserError)
 from raumvo_jax._version import __version__
 
 # name -> (module, one-line help)
@@ -26,10 +27,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("raumvo_jax.eval._cli", "KITTI odometry metrics (t_err, r_err, ATE, RPE), tables and plots of predicted trajectories"),
     "demo": ("raumvo_jax.demo", "the whole pipeline on a small synthetic world in minutes: table and plot"),
 }
-
-
-class UserError(Exception):
-    """An error caused by the user's input: printed as one line, exit code 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -24,7 +24,7 @@ import shutil
 import time
 
 from raumvo_jax._atomic import atomic_write_json, atomic_write_text
-from raumvo_jax.cli import UserError
+from raumvo_jax._errors import UserError
 
 # The demo's world and training: small enough for about 10 minutes on a 2-core CPU.
 DEMO = {

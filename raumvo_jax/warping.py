@@ -13,11 +13,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from raumvo_jax.geometry import camera, se3
 from raumvo_jax.geometry._checks import check_trailing
 
-__all__ = ["bilinear_sample", "inverse_warp", "Warp"]
+__all__ = ["bilinear_sample", "inverse_warp", "Warp", "view_synthesis_error"]
 
 
 def bilinear_sample(image, pixels, padding: str = "border"):
@@ -129,3 +130,24 @@ def inverse_warp(source_image, target_depth, T_source_target, K, source_depth=No
     if source_depth is not None:
         projected, _ = bilinear_sample(source_depth, pixels, padding=padding)
     return Warp(image=image, valid=valid, computed_depth=computed_depth, projected_depth=projected, pixels=pixels)
+
+
+def view_synthesis_error(target_image, target_depth, source_image, source_depth, T_source_target, K):
+    """Warp a source frame into the target with exact depth and pose, and compare.
+
+    The synthetic world's correctness check: with ground truth everything, the synthesized
+    target must reproduce the rendered one. target_image / source_image: (H, W, 3) float in [0, 1];
+    target_depth / source_depth: (H, W) metres (0 = sky); T_source_target: (4, 4); K: (3, 3).
+    Returns ``(error, valid, visible)``, each (H, W): the per-pixel mean absolute colour error,
+    pixels that project inside the source onto a surface, and those of them not occluded in the
+    source (projected and computed source depth within 2 %).
+    """
+    warp = inverse_warp(jnp.asarray(source_image[None]), jnp.asarray(target_depth[None, ..., None]),
+                        jnp.asarray(T_source_target[None]), jnp.asarray(K[None]),
+                        source_depth=jnp.asarray(source_depth[None, ..., None]), padding="zeros")
+    valid = np.asarray(warp.valid[0, ..., 0]) & (target_depth > 0)
+    projected = np.asarray(warp.projected_depth[0, ..., 0])
+    computed = np.asarray(warp.computed_depth[0, ..., 0])
+    visible = valid & (np.abs(projected - computed) < 0.02 * computed)
+    error = np.abs(np.asarray(warp.image[0]) - target_image).mean(-1)
+    return error, valid, visible

@@ -10,6 +10,7 @@ from raumvo_jax.data import open_kitti_sequence, synthesize
 from raumvo_jax.data import synthetic as syn
 from raumvo_jax.data.textures import build_atlas
 from raumvo_jax.geometry import se3, so3
+from raumvo_jax.warping import view_synthesis_error
 
 
 @pytest.fixture(scope="module")
@@ -126,14 +127,14 @@ def test_view_synthesis_reproduces_frame(atlas, drive):
         Is, Ds = r.render(traj.T_world_cam[t + 1])
         assert traj.speed[t] > 2.0
         T_s_t = se3.relative(traj.T_world_cam[t + 1], traj.T_world_cam[t])
-        error, _, visible = syn.view_synthesis_error(It, Dt, Is, Ds, T_s_t, K)  # visible: not occluded in t+1
+        error, _, visible = view_synthesis_error(It, Dt, Is, Ds, T_s_t, K)  # visible: not occluded in t+1
         assert visible.mean() > 0.5
         err = error[visible].mean()
         errors.append(err)
         # a wrong pose must fail: shift by 0.3 m sideways
         T_bad = T_s_t.copy()
         T_bad[0, 3] += 0.3
-        error_bad, valid_bad, _ = syn.view_synthesis_error(It, Dt, Is, Ds, T_bad, K)
+        error_bad, valid_bad, _ = view_synthesis_error(It, Dt, Is, Ds, T_bad, K)
         bad = error_bad[visible & valid_bad].mean()
         assert bad > 2 * err
     assert max(errors) < 0.02, errors

@@ -49,7 +49,6 @@ from raumvo_jax.data.textures import MATERIAL_INDEX, TextureAtlas, build_atlas, 
 from raumvo_jax.geometry import camera, se3, so3
 
 __all__ = [
-    "view_synthesis_error",
     "KITTI_K",
     "KITTI_SIZE",
     "FRAME_RATE",
@@ -897,31 +896,6 @@ def _calib_text(K: np.ndarray) -> str:
 
 def _write_text(path: str, text: str) -> None:
     atomic_write_text(path, text)
-
-
-def view_synthesis_error(target_image, target_depth, source_image, source_depth, T_source_target, K):
-    """Warp a rendered source frame into the target with exact depth and pose.
-
-    The world's correctness check: with ground truth everything, the synthesized target must
-    reproduce the rendered one. target_image / source_image: (H, W, 3) float in [0, 1];
-    target_depth / source_depth: (H, W) metres (0 = sky); T_source_target: (4, 4); K: (3, 3).
-    Returns ``(error, valid, visible)``, each (H, W): the per-pixel mean absolute colour error,
-    pixels that project inside the source onto a surface, and those of them not occluded in the
-    source (projected and computed source depth within 2 %).
-    """
-    import jax.numpy as jnp
-
-    from raumvo_jax.warping import inverse_warp
-
-    warp = inverse_warp(jnp.asarray(source_image[None]), jnp.asarray(target_depth[None, ..., None]),
-                        jnp.asarray(T_source_target[None]), jnp.asarray(K[None]),
-                        source_depth=jnp.asarray(source_depth[None, ..., None]), padding="zeros")
-    valid = np.asarray(warp.valid[0, ..., 0]) & (target_depth > 0)
-    projected = np.asarray(warp.projected_depth[0, ..., 0])
-    computed = np.asarray(warp.computed_depth[0, ..., 0])
-    visible = valid & (np.abs(projected - computed) < 0.02 * computed)
-    error = np.abs(np.asarray(warp.image[0]) - target_image).mean(-1)
-    return error, valid, visible
 
 
 def poses_text(poses: np.ndarray) -> str:

@@ -26,7 +26,7 @@ import sys
 import tempfile
 import warnings
 
-from raumvo_jax.cli import UserError
+from raumvo_jax._errors import UserError
 from raumvo_jax.eval.align import ALIGNMENTS
 from raumvo_jax.eval.kitti_metrics import TRAIN_SEQUENCES, average_metrics, evaluate_sequence_detailed
 from raumvo_jax.eval.tables import format_table, write_tables
