@@ -17,9 +17,7 @@ comparable to KITTI's).
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
-import io
 import os
 import pathlib
 import sys
@@ -36,6 +34,11 @@ import paper_numbers  # noqa: E402
 
 from raumvo_jax import odometry  # noqa: E402
 from raumvo_jax._atomic import atomic_write_json, atomic_write_text  # noqa: E402
+from raumvo_jax.eval.tables import (  # noqa: E402
+    comparison_csv,
+    comparison_markdown,
+    rows_from_evaluation,
+)
 
 METRICS = paper_numbers.METRICS
 METRIC_LABELS = paper_numbers.METRIC_LABELS
@@ -176,18 +179,6 @@ def columns_for(setup_or_sequences, evaluation: dict | None = None) -> list[str]
     return cols
 
 
-def rows_from_evaluation(method: str, evaluation: dict, columns, metrics=METRICS, source: str = "ours") -> list[dict]:
-    """Table rows of one method from an ``evaluate`` dict (one row per metric)."""
-    rows = []
-    for metric in metrics:
-        row = {"method": method, "metric": metric, "source": source}
-        for col in columns:
-            block = evaluation.get(col) if col in ("train_avg", "total_avg") else evaluation["sequences"].get(col)
-            row[col] = None if block is None else block.get(metric)
-        rows.append(row)
-    return rows
-
-
 def rows_from_paper(table: dict, methods: dict[str, str], columns, metrics=METRICS) -> list[dict]:
     """Rows of published numbers: ``methods`` maps the table's key to the printed name.
 
@@ -207,35 +198,6 @@ def rows_from_paper(table: dict, methods: dict[str, str], columns, metrics=METRI
                 row[col] = entry[metric][paper_cols.index(col)] if col in paper_cols else None
             rows.append(row)
     return rows
-
-
-def _fmt(value) -> str:
-    if value is None or (isinstance(value, float) and not np.isfinite(value)):
-        return "-"
-    return f"{value:.3f}"
-
-
-def markdown_table(columns, rows) -> str:
-    header = ["method", "metric"] + [c.replace("_", " ") for c in columns]
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join([" --- "] * len(header)) + "|"]
-    previous = None
-    for row in rows:
-        method = row["method"] + (" (paper)" if row["source"] == "paper" else "")
-        shown = method if method != previous else ""
-        previous = method
-        lines.append("| " + " | ".join([shown, METRIC_LABELS.get(row["metric"], row["metric"])]
-                                       + [_fmt(row.get(c)) for c in columns]) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def csv_table(columns, rows) -> str:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(["method", "source", "metric"] + list(columns))
-    for row in rows:
-        writer.writerow([row["method"], row["source"], row["metric"]]
-                        + ["" if row.get(c) is None else f"{row[c]:.6g}" for c in columns])
-    return buffer.getvalue()
 
 
 def paper_rows_for(setup: Setup, table: dict, methods: dict[str, str], metrics=METRICS):
@@ -264,19 +226,19 @@ def write_table(out: pathlib.Path, stem: str, title: str, columns, rows, block=N
     """``out/stem.md`` and ``out/stem.csv``; ``block = (columns, rows)`` is shown after ours
     under its own header (the paper's KITTI numbers beside a synthetic run)."""
     out.mkdir(parents=True, exist_ok=True)
-    text = f"# {title}\n\n" + markdown_table(columns, rows)
+    text = f"# {title}\n\n" + comparison_markdown(columns, rows)
     all_rows, all_cols = list(rows), list(columns)
     if block is not None:
         block_cols, block_rows = block
         text += "\nPublished in the paper (KITTI; not comparable with a synthetic run):\n\n"
-        text += markdown_table(block_cols, block_rows)
+        text += comparison_markdown(block_cols, block_rows)
         all_rows += list(block_rows)
         all_cols += [c for c in block_cols if c not in all_cols]
     for note in notes:
         text += f"\n{note}\n"
     md, cs = out / f"{stem}.md", out / f"{stem}.csv"
     atomic_write_text(md, text)
-    atomic_write_text(cs, csv_table(all_cols, all_rows))
+    atomic_write_text(cs, comparison_csv(all_cols, all_rows))
     return [str(md), str(cs)]
 
 

@@ -10,12 +10,13 @@ Metrics: t_err (%), r_err (deg / 100 m), ate (m), rpe_trans (m), rpe_rot (deg), 
 odometry definitions of ``raumvo_jax.eval`` with 7-DoF alignment (the paper uses DF-VO"s tool).
 """
 
+from raumvo_jax.eval import tables
+
 SEQUENCES = ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10"]
 MAIN_COLUMNS = SEQUENCES + ["train_avg", "total_avg"]
 TEST_COLUMNS = ["09", "10"]
-METRICS = ["t_err", "r_err", "ate", "rpe_trans", "rpe_rot"]
-METRIC_LABELS = {"t_err": "t_err (%)", "r_err": "r_err (deg/100m)", "ate": "ATE (m)", "rpe_trans": "RPE (m)",
-                 "rpe_rot": "RPE (deg)"}
+METRICS = list(tables.METRICS)
+METRIC_LABELS = tables.METRIC_LABELS
 
 # Table "Odometry quantitative evaluation" (table:kitti_benchmark); peers from DF-VO"s paper.
 TABLE_MAIN = {

@@ -70,3 +70,20 @@ def test_plots_write_pngs(tmp_path):
     _png_size(tmp_path.joinpath(plot_rotation_errors({"noisy": ev}, tmp_path / "r.png").split("/")[-1]))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.png", "s.png", "t.png"]
     assert np.isfinite(ev.rpe_rot).all()
+
+
+def test_comparison_rows_print_our_values_and_mark_published_ones():
+    from raumvo_jax.eval import comparison_csv, comparison_markdown, rows_from_evaluation
+
+    evaluation = {"sequences": {"09": {"t_err": 1.23456, "ate": None}}, "total_avg": {"t_err": 2.0, "ate": 3.5}}
+    rows = rows_from_evaluation("ours", evaluation, ["09", "total_avg"], metrics=("t_err", "ate"))
+    assert rows == [{"method": "ours", "metric": "t_err", "source": "ours", "09": 1.23456, "total_avg": 2.0},
+                    {"method": "ours", "metric": "ate", "source": "ours", "09": None, "total_avg": 3.5}]
+    paper = [{"method": "X", "metric": "t_err", "source": "paper", "09": float("nan"), "total_avg": 4.0}]
+    text = comparison_markdown(["09", "total_avg"], rows + paper).splitlines()
+    assert text[0] == "| method | metric | 09 | total avg |"
+    assert text[2:] == ["| ours | t_err (%) | 1.235 | 2.000 |", "|  | ATE (m) | - | 3.500 |",
+                        "| X (paper) | t_err (%) | - | 4.000 |"]
+    back = list(csv.reader(io.StringIO(comparison_csv(["09", "total_avg"], rows))))
+    assert back == [["method", "source", "metric", "09", "total_avg"], ["ours", "ours", "t_err", "1.23456", "2"],
+                    ["ours", "ours", "ate", "", "3.5"]]

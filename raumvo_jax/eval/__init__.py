@@ -28,7 +28,7 @@ from raumvo_jax.eval.kitti_metrics import (
     path_distances,
 )
 from raumvo_jax.eval.plots import plot_rotation_errors, plot_segment_errors, plot_trajectories
-from raumvo_jax.eval.tables import format_table, write_tables
+from raumvo_jax.eval.tables import comparison_csv, comparison_markdown, format_table, rows_from_evaluation, write_tables
 from raumvo_jax.eval.trajectory_io import (
     EvaluationNotice,
     KittiTrajectory,
@@ -63,6 +63,9 @@ __all__ = [
     "plot_segment_errors",
     "plot_trajectories",
     "format_table",
+    "rows_from_evaluation",
+    "comparison_markdown",
+    "comparison_csv",
     "write_tables",
     "EvaluationNotice",
     "KittiTrajectory",

@@ -4,6 +4,11 @@ Public API (stable)
 -------------------
 - :func:`format_table` ``(metrics, fmt="markdown", *, method=None) -> str``
 - :func:`write_tables` ``(metrics, out_dir, *, stem="metrics") -> list[paths]``
+- Comparison tables (methods as rows, the experiment scripts' shape): :func:`rows_from_evaluation`
+  ``(method, evaluation, columns) -> rows``, :func:`comparison_markdown` and :func:`comparison_csv`
+  ``(columns, rows) -> str``; a row is ``{"method", "metric", "source", <column>: value}`` with
+  ``source`` ``ours`` or ``paper`` (published numbers). ``METRICS`` / ``METRIC_LABELS``: the keys
+  and printed names of the rows.
 
 ``metrics`` is the dict of :func:`raumvo_jax.eval.kitti_metrics.evaluate`
 (the ``metrics.json`` shape). Rows: t_err (%), r_err (deg/100 m), ATE (m),
@@ -17,11 +22,13 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import os
 
 from raumvo_jax.eval.trajectory_io import _write_atomic
 
-__all__ = ["ROWS", "format_table", "write_tables"]
+__all__ = ["ROWS", "METRICS", "METRIC_LABELS", "format_table", "write_tables", "rows_from_evaluation",
+           "comparison_markdown", "comparison_csv"]
 
 #: (metric key, markdown/CSV label, LaTeX label)
 ROWS = (
@@ -32,6 +39,8 @@ ROWS = (
     ("rpe_rot", "RPE (deg)", r"RPE ($^\circ$)"),
 )
 FORMATS = ("markdown", "csv", "latex")
+METRICS = tuple(key for key, _, _ in ROWS)
+METRIC_LABELS = {key: label for key, label, _ in ROWS}
 
 
 def _columns(metrics: dict) -> list[tuple[str, dict]]:
@@ -89,3 +98,51 @@ def write_tables(metrics: dict, out_dir, *, stem: str = "metrics") -> list[str]:
         _write_atomic(path, format_table(metrics, fmt))
         paths.append(path)
     return paths
+
+
+def rows_from_evaluation(method: str, evaluation: dict, columns, metrics=METRICS, source: str = "ours") -> list[dict]:
+    """Comparison-table rows of one method from an ``evaluate`` dict, one row per metric.
+
+    columns: sequence names, ``train_avg`` and ``total_avg`` (a column the evaluation lacks is None).
+    """
+    rows = []
+    for metric in metrics:
+        row = {"method": method, "metric": metric, "source": source}
+        for col in columns:
+            block = evaluation.get(col) if col in ("train_avg", "total_avg") else evaluation["sequences"].get(col)
+            row[col] = None if block is None else block.get(metric)
+        rows.append(row)
+    return rows
+
+
+def _comparison_cell(value) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return _cell(value)
+
+
+def comparison_markdown(columns, rows) -> str:
+    """Markdown of comparison rows: method (printed once per block, ``(paper)`` for published
+    rows), metric label, then the columns with three decimals ("-" where undefined)."""
+    header = ["method", "metric"] + [c.replace("_", " ") for c in columns]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join([" --- "] * len(header)) + "|"]
+    previous = None
+    for row in rows:
+        method = row["method"] + (" (paper)" if row["source"] == "paper" else "")
+        shown = method if method != previous else ""
+        previous = method
+        lines.append("| " + " | ".join([shown, METRIC_LABELS.get(row["metric"], row["metric"])]
+                                       + [_comparison_cell(row.get(c)) for c in columns]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def comparison_csv(columns, rows) -> str:
+    """CSV of comparison rows: method, source, metric key, then the columns (6 significant digits,
+    empty where undefined)."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["method", "source", "metric"] + list(columns))
+    for row in rows:
+        writer.writerow([row["method"], row["source"], row["metric"]]
+                        + ["" if row.get(c) is None else f"{row[c]:.6g}" for c in columns])
+    return buffer.getvalue()
