@@ -19,9 +19,9 @@ LINT = shutil.which("lint-imports") or os.path.join(os.path.dirname(sys.executab
 KNOWN = {
     # helper cfg: train_small's training-config part is cfg's; it stays in demo until then
     ("experiments/_common.py", "raumvo_jax.demo"),
-    # benchmarks that reuse a test's reference or batch builder (not moved in issue 14's odometry part)
+    # --loop-reference times the tests' independent float64 transcription of the KITTI protocol
+    # against the package: it stays in tests/ (in the package it would not be independent)
     ("benchmarks/bench_eval.py", "eval_synthetic"),
-    ("benchmarks/bench_train_step.py", "test_train_step"),
 }
 # The application layer: scripts use the library below it, not the commands or the demo.
 APPLICATION = ("raumvo_jax.demo", "raumvo_jax.cli", "raumvo_jax._odometry_cli", "raumvo_jax._train_cli")
