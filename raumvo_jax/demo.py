@@ -18,7 +18,6 @@ how well RAUM-VO does: for that, train longer (``raumvo train --config cpu_small
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import shutil
 import time

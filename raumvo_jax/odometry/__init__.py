@@ -29,21 +29,11 @@ frame i + 1 into frame i); the trajectory is ``T_w_(i+1) = T_w_i @ T_i_(i+1)`` w
 from raumvo_jax.odometry._batching import predict_pose_vectors
 from raumvo_jax.odometry._diagnostics import OdometryResult, PairDiagnostics, load_diagnostics
 from raumvo_jax.odometry._driver import run_odometry
-from raumvo_jax.odometry._estimators import (
-    F2F,
-    SOURCES,
-    Estimate,
-    Estimator,
-    Pairs,
-    PnP,
-    PoseNetwork,
-    ScaleAlignment,
-    check_estimators,
-    estimators_for,
-    sample_depth,
-)
+from raumvo_jax.odometry._estimators import Estimate, Estimator, Pairs, PoseNetwork
+from raumvo_jax.odometry._f2f_source import F2F
 from raumvo_jax.odometry._matching import pad_matches, streaming_matcher
 from raumvo_jax.odometry._motion import chain, select_motion, substitute_ground_truth
+from raumvo_jax.odometry._registry import SOURCES, check_estimators, estimators_for
 from raumvo_jax.odometry._sequence import (
     check_sequence_for_odometry,
     missing_matches_message,
@@ -62,6 +52,7 @@ from raumvo_jax.odometry._settings import (
     OdometrySettings,
     check_mode,
 )
+from raumvo_jax.odometry._two_view import PnP, ScaleAlignment, sample_depth
 from raumvo_jax.odometry._writers import save_result
 
 __all__ = [

@@ -2,7 +2,7 @@
 
 The driver runs the pose network (every mode's fallback), pads the matches, runs the mode's
 rotation source and then its translation source (``MODE_SOURCES``, estimators of
-``_estimators``), takes each estimate where it is valid (``select_motion``) and chains the
+``_registry``), takes each estimate where it is valid (``select_motion``) and chains the
 relative poses into the trajectory.
 """
 
@@ -16,9 +16,10 @@ import numpy as np
 
 from raumvo_jax.odometry._batching import progress_bar
 from raumvo_jax.odometry._diagnostics import OdometryResult, PairDiagnostics
-from raumvo_jax.odometry._estimators import Estimate, Estimator, Pairs, PoseNetwork, estimators_for
+from raumvo_jax.odometry._estimators import Estimate, Estimator, Pairs, PoseNetwork
 from raumvo_jax.odometry._matching import pad_matches
 from raumvo_jax.odometry._motion import chain, select_motion
+from raumvo_jax.odometry._registry import estimators_for
 from raumvo_jax.odometry._settings import MODES_NEEDING_DEPTH, MODES_NEEDING_MATCHES, OdometrySettings, check_mode
 
 
