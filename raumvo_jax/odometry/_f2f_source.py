@@ -59,6 +59,7 @@ class F2F:
 
     @classmethod
     def from_settings(cls, settings: OdometrySettings, **fields) -> "F2F":
+        """The estimator ``settings`` describe; ``fields`` (e.g. ``solve``) replace its defaults."""
         solve = fields.pop("solve", None) or _default_f2f_solve(max_steps=settings.f2f_max_steps,
                                                                 min_matches=settings.min_matches,
                                                                 robust=settings.f2f_robust)

@@ -64,6 +64,7 @@ class PnP:
 
     @classmethod
     def from_settings(cls, settings: OdometrySettings, **fields) -> "PnP":
+        """The estimator ``settings`` describe; ``fields`` (e.g. ``solve``) replace its defaults."""
         return cls(solve=fields.pop("solve", None) or _default_pnp_solve(), **fields)
 
     def __call__(self, pairs: Pairs, prior: Estimate) -> Estimate:
@@ -119,6 +120,7 @@ class ScaleAlignment:
 
     @classmethod
     def from_settings(cls, settings: OdometrySettings, **fields) -> "ScaleAlignment":
+        """The estimator ``settings`` describe; ``fields`` (e.g. ``solve``) replace its defaults."""
         return cls(align=fields.pop("align", None) or _default_align(),
                    direction=fields.pop("direction", settings.scale_source), **fields)
 
