@@ -28,7 +28,7 @@ import tempfile
 
 import numpy as np
 
-from raumvo_jax.cli import UserError
+from raumvo_jax._errors import UserError
 from raumvo_jax.eval import depth as D
 
 SCALINGS_REPORTED = ("median", "sequence_median")

@@ -20,6 +20,7 @@ import importlib
 import os
 import sys
 
+from raumvo_jax._errors import UserError  # noqa: F401  (re-exported: raumvo_jax.cli.UserError)
 from raumvo_jax._version import __version__
 
 # name -> (module, one-line help)
@@ -34,10 +35,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-class UserError(Exception):
-    """An error caused by the user's input: printed as one line, exit code 2."""
-
-
 # name -> the output paths of a parsed command line (what the command creates or writes into)
 OUTPUTS = {
     "synth": lambda a: [a.out],
@@ -46,6 +43,7 @@ OUTPUTS = {
     "odometry": lambda a: [a.out],
     "evaluate": lambda a: [a.out],
     "demo": lambda a: [a.out],
+    "depth": lambda a: [a.out],
 }
 
 

@@ -50,7 +50,6 @@ from raumvo_jax.data.textures import MATERIAL_INDEX, TextureAtlas, build_atlas, 
 from raumvo_jax.geometry import camera, se3, so3
 
 __all__ = [
-    "view_synthesis_error",
     "KITTI_K",
     "KITTI_SIZE",
     "FRAME_RATE",
@@ -921,31 +920,6 @@ def _write_npy(path: str, array: np.ndarray) -> None:
     _write_bytes(path, buf.getbuffer())
 
 
-def view_synthesis_error(target_image, target_depth, source_image, source_depth, T_source_target, K):
-    """Warp a rendered source frame into the target with exact depth and pose.
-
-    The world's correctness check: with ground truth everything, the synthesized target must
-    reproduce the rendered one. target_image / source_image: (H, W, 3) float in [0, 1];
-    target_depth / source_depth: (H, W) metres (0 = sky); T_source_target: (4, 4); K: (3, 3).
-    Returns ``(error, valid, visible)``, each (H, W): the per-pixel mean absolute colour error,
-    pixels that project inside the source onto a surface, and those of them not occluded in the
-    source (projected and computed source depth within 2 %).
-    """
-    import jax.numpy as jnp
-
-    from raumvo_jax.warping import inverse_warp
-
-    warp = inverse_warp(jnp.asarray(source_image[None]), jnp.asarray(target_depth[None, ..., None]),
-                        jnp.asarray(T_source_target[None]), jnp.asarray(K[None]),
-                        source_depth=jnp.asarray(source_depth[None, ..., None]), padding="zeros")
-    valid = np.asarray(warp.valid[0, ..., 0]) & (target_depth > 0)
-    projected = np.asarray(warp.projected_depth[0, ..., 0])
-    computed = np.asarray(warp.computed_depth[0, ..., 0])
-    visible = valid & (np.abs(projected - computed) < 0.02 * computed)
-    error = np.abs(np.asarray(warp.image[0]) - target_image).mean(-1)
-    return error, valid, visible
-
-
 def poses_text(poses: np.ndarray) -> str:
     """KITTI pose lines (12 floats, row-major 3x4) of (N, 4, 4) poses."""
     return "".join(" ".join(f"{v:.12e}" for v in T[:3].reshape(-1)) + "\n" for T in poses)
@@ -1114,3 +1088,27 @@ def _synthesize_parallel(root, indices, num_frames, size, seed, noise_std, worke
             if bar is not None:
                 bar.update(n)
     return [f.result() for f in futures]
+
+
+def prepare_world(root, train, test, frames: int, size, seed: int, progress: bool = True) -> dict:
+    """Render (or reuse) a synthetic world: sequences ``train + test`` (indices) of ``frames``
+    frames at ``size`` (W, H), KITTI layout under ``root``; returns its ``synth.json``.
+
+    A world already at ``root`` with the same frames, size, seed and sequences is reused (the
+    demo and the experiment scripts share one); any other is replaced.
+    """
+    root = os.fspath(root)
+    indices = [int(i) for i in list(train) + list(test)]
+    manifest_path = os.path.join(root, "synth.json")
+    if os.path.exists(manifest_path):
+        with open(manifest_path) as f:
+            manifest = json.load(f)
+        have = sorted(int(s["sequence"]) for s in manifest.get("sequences", []))
+        if (manifest.get("frames") == frames and list(manifest.get("size", [])) == list(size)
+                and manifest.get("seed") == seed and have == sorted(indices)):
+            print("      reusing", root)
+            return manifest
+    if os.path.exists(root):
+        shutil.rmtree(root)
+    return synthesize(root, sequences=indices, num_frames=frames, size=tuple(size), seed=seed,
+                      train=[f"{i:02d}" for i in train], test=[f"{i:02d}" for i in test], progress=progress)
