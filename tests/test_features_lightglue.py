@@ -437,21 +437,44 @@ def test_parity_log_assignment_small_pair(disk_lightglue):
     args = [a[None] for a in fixture_args(fx, 128)]
     out = jax.jit(lg.LightGlue().apply)(disk_lightglue, *args)
     got = np.asarray(out.log_assignment[0])
-    # float32 through 9 layers: entries near -60 differ by ~1e-3 absolute, ~2e-5 relative
+    # float32 through 9 layers: entries near -60 differ by ~1e-3 absolute, ~2e-5 relative; as
+    # probabilities by up to ~2.5e-5 (the issue's bound for matching scores is 1e-4)
     np.testing.assert_allclose(got, small["log_assignment"], rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(np.exp(got), np.exp(small["log_assignment"]), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(np.exp(got), np.exp(small["log_assignment"]), rtol=0, atol=1e-4)
     np.testing.assert_array_equal(np.asarray(out.matches0[0]), small["matches0"])
     np.testing.assert_array_equal(np.asarray(out.matches1[0]), small["matches1"])
 
 
 def test_padding_invariance_with_real_weights(disk_lightglue):
+    """In float64 padding changes nothing beyond rounding (a leak through the masks would show far
+    above 1e-9); in float32 (``match_lightglue``) the reductions of another length round
+    differently, by up to ~2e-5 on the scores (measured)."""
     fx = load_fixture("12-13")
-    m, n = 400, 350
     (k0, d0, _, size, k1, d1, _, _) = fixture_args(fx)
+    m, n, k = 100, 90, 128
+    v64 = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), disk_lightglue)
+    apply = jax.jit(lg.LightGlue().apply)
+    s64 = size[None].astype(np.float64)
+
+    def run(a, b, mask0, mask1):
+        return apply(v64, k0[None, :a].astype(np.float64), d0[None, :a].astype(np.float64), mask0[None], s64,
+                     k1[None, :b].astype(np.float64), d1[None, :b].astype(np.float64), mask1[None], s64)
+
+    plain = run(m, n, np.ones(m, bool), np.ones(n, bool))
+    padded = run(k, k, np.arange(k) < m, np.arange(k) < n)
+    assert padded.log_assignment.dtype == jnp.float64
+    lp, lq = np.asarray(plain.log_assignment[0]), np.asarray(padded.log_assignment[0])
+    np.testing.assert_allclose(lq[:m, :n], lp[:m, :n], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(lq[:m, -1], lp[:m, -1], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(lq[-1, :n], lp[-1, :n], rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(padded.matches0[0, :m]), np.asarray(plain.matches0[0]))
+    assert (np.asarray(plain.matches0[0]) >= 0).sum() > 30
+
+    m, n = 400, 350
     padded_m, padded_s = lg.match_lightglue(disk_lightglue, k0, d0, np.arange(512) < m, size,
                                             k1, d1, np.arange(512) < n, size)
     plain_m, plain_s = lg.match_lightglue(disk_lightglue, k0[:m], d0[:m], np.ones(m, bool), size,
                                           k1[:n], d1[:n], np.ones(n, bool), size)
-    np.testing.assert_allclose(np.asarray(padded_s[:m]), np.asarray(plain_s), rtol=0, atol=1e-5)
-    np.testing.assert_array_equal(np.asarray(padded_m[:m]), np.asarray(plain_m))
+    np.testing.assert_allclose(np.asarray(padded_s[:m]), np.asarray(plain_s), rtol=0, atol=1e-4)
+    assert np.mean(np.asarray(padded_m[:m]) == np.asarray(plain_m)) >= 0.99
     assert np.all(np.asarray(padded_m[m:]) == -1)
