@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import functools
 import re
-from typing import Mapping, NamedTuple
+from typing import Mapping
 
 import flax.linen as nn
 import jax
@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from raumvo_jax.features.convert import _list
+from raumvo_jax.features.superglue import SuperGlueOutput
 
 __all__ = [
     "LightGlue",
@@ -65,16 +66,10 @@ __all__ = [
 _NEG = -1e30  # "minus infinity" for masked logits that keeps all-masked rows finite
 
 
-class LightGlueOutput(NamedTuple):
-    """matches0 (B, M) int32 index into set 1 or -1; matches1 (B, N) likewise;
-    matching_scores0 (B, M), matching_scores1 (B, N) float in [0, 1] (0 where not mutual);
-    log_assignment (B, M + 1, N + 1) (last row/column: unmatched; -inf at padding)."""
-
-    matches0: jax.Array
-    matches1: jax.Array
-    matching_scores0: jax.Array
-    matching_scores1: jax.Array
-    log_assignment: jax.Array
+# The same five outputs as SuperGlue's: matches0 (B, M) int32 index into set 1 or -1; matches1
+# (B, N) likewise; matching_scores0 (B, M), matching_scores1 (B, N) in [0, 1] (0 where not mutual);
+# log_assignment (B, M + 1, N + 1) (last row/column: the point stays unmatched; -inf at padding).
+LightGlueOutput = SuperGlueOutput
 
 
 def normalize_keypoints(keypoints, image_size):
