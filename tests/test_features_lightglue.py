@@ -389,6 +389,8 @@ def test_converter_refuses_wrong_files_naming_the_keys(tiny):
     superglue_like = {"bin_score": np.zeros((), np.float32), "gnn.layers.0.attn.merge.weight": np.zeros((4, 4, 1))}
     with pytest.raises(ValueError, match="looks like a SuperPoint/SuperGlue weight file"):
         lg.lightglue_variables(superglue_like, **kw)
+    with pytest.raises(ValueError, match=r"looks like a DISK weight file.*unexpected keys: extractor"):
+        lg.lightglue_variables({"extractor": {"unet.path_down.0.1.3.bias": np.zeros(3)}}, **kw)
     with pytest.raises(ValueError, match="holds non-finite values"):
         lg.lightglue_variables(dict(sd, **{"posenc.Wr.weight": np.full_like(sd["posenc.Wr.weight"], np.nan)}), **kw)
     with pytest.raises(ValueError, match="expected a state dict"):

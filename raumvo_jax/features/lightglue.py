@@ -355,7 +355,8 @@ def lightglue_variables(state_dict: Mapping[str, np.ndarray], source: str = "sta
             hint = " (this looks like a SuperPoint/SuperGlue weight file)"
         elif any(k.startswith(("extractor", "unet.", "descriptor")) for k in state):
             hint = " (this looks like a DISK weight file)"
-        raise ValueError(f"{source}: not a LightGlue (DISK) state dict{hint}: {'; '.join(parts)}")
+        raise ValueError(f"{source}: not a LightGlue state dict (input_dim {input_dim}, descriptor_dim "
+                         f"{descriptor_dim}, {num_layers} layers){hint}: {'; '.join(parts)}")
 
     def f32(key):
         x = np.asarray(state[key], np.float32)
