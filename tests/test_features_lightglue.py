@@ -164,7 +164,8 @@ def pad(x, k, seed):
 
 
 def tiny_model(threshold=0.1):
-    return lg.LightGlue(input_dim=IN, descriptor_dim=D, num_layers=LAYERS, num_heads=HEADS, filter_threshold=threshold)
+    return lg.LightGlue(input_dim=IN, descriptor_dim=D, num_layers=LAYERS, num_heads=HEADS,
+                        filter_threshold=threshold)
 
 
 _apply_tiny = jax.jit(tiny_model().apply)

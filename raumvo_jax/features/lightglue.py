@@ -319,7 +319,8 @@ def lightglue_state_dict_shapes(input_dim: int = 128, descriptor_dim: int = 256,
         shapes.update({f"{p}.matchability.weight": (1, d), f"{p}.matchability.bias": (1,),
                        f"{p}.final_proj.weight": (d, d), f"{p}.final_proj.bias": (d,), f"{p}.r": (1,)})
         if i < num_layers - 1:
-            shapes.update({f"token_confidence.{i}.token.0.weight": (1, d), f"token_confidence.{i}.token.0.bias": (1,)})
+            p = f"token_confidence.{i}.token.0"
+            shapes.update({f"{p}.weight": (1, d), f"{p}.bias": (1,)})
     return shapes
 
 
@@ -375,8 +376,8 @@ def lightglue_variables(state_dict: Mapping[str, np.ndarray], source: str = "sta
     params = {"input_proj": dense("input_proj"), "posenc": f32("posenc.Wr.weight").T,
               "final_proj": dense(f"{last}.final_proj"), "matchability": dense(f"{last}.matchability")}
     for i in range(num_layers):
-        params[f"self_attn_{i}"] = {"Wqkv": dense(f"self_attn.{i}.Wqkv"), "out_proj": dense(f"self_attn.{i}.out_proj"),
-                                    "ffn": ffn(f"self_attn.{i}")}
+        p = f"self_attn.{i}"
+        params[f"self_attn_{i}"] = {"Wqkv": dense(f"{p}.Wqkv"), "out_proj": dense(f"{p}.out_proj"), "ffn": ffn(p)}
         params[f"cross_attn_{i}"] = {sub: dense(f"cross_attn.{i}.{sub}") for sub in ("to_qk", "to_v", "to_out")}
         params[f"cross_attn_{i}"]["ffn"] = ffn(f"cross_attn.{i}")
     return {"params": params}
