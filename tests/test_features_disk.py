@@ -219,6 +219,10 @@ def test_detect_input_errors():
         detect_disk(variables, np.zeros((32, 32), np.float32), 10)
     with pytest.raises(ValueError, match=r"not a multiple of 16 and pad_if_not_divisible is False"):
         detect_disk(variables, np.zeros((30, 32, 3), np.float32), 10, pad_if_not_divisible=False)
+    with pytest.raises(ValueError, match=r"detect_disk: 'image' contains NaN or inf"):
+        detect_disk(variables, np.full((32, 32, 3), np.nan, np.float32), 10)
+    with pytest.raises(ValueError, match=r"detect_disk: 'image' must lie in \[0, 1\], got values in \[255, 255\]"):
+        detect_disk(variables, np.full((32, 32, 3), 255.0, np.float32), 10)
     with pytest.raises(ValueError, match=r"max_keypoints must be >= 1"):
         detect_disk(variables, np.zeros((32, 32, 3), np.float32), 0)
     with pytest.raises(ValueError, match=r"DISK: image height and width must be multiples of 16"):

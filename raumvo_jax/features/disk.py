@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from raumvo_jax.features.convert import _check, _f32
+from raumvo_jax.features.superpoint import _normalize  # torch's F.normalize
 
 __all__ = ["DISK", "DiskFeatures", "disk_variables", "disk_state_dict_shapes", "detect_disk", "strict_maxima",
            "select_keypoints", "DIVISOR"]
@@ -259,10 +260,6 @@ def select_keypoints(heatmap, candidates, max_keypoints: int):
     return index, mask
 
 
-def _normalize(x, eps=1e-12):
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
-
-
 @functools.partial(jax.jit, static_argnames=("model", "max_keypoints", "nms_window"))
 def _detect(variables, image, score_threshold, model: DISK, max_keypoints: int, nms_window: int):
     h, w, _ = image.shape
@@ -295,6 +292,12 @@ def detect_disk(variables, image, max_keypoints: int, nms_window: int = 5, score
       :class:`DiskFeatures` with K entries: keypoints (K, 2) pixels (u, v), scores (K,),
       descriptors (K, desc_dim) unit-norm, mask (K,) bool.
     """
+    if isinstance(image, np.ndarray) and np.issubdtype(image.dtype, np.floating):  # host arrays: checked here
+        if not np.all(np.isfinite(image)):
+            raise ValueError("detect_disk: 'image' contains NaN or inf")
+        if image.size and (image.min() < 0.0 or image.max() > 1.0):
+            raise ValueError(f"detect_disk: 'image' must lie in [0, 1], got values in "
+                             f"[{image.min():.4g}, {image.max():.4g}]")
     image = jnp.asarray(image)
     if image.ndim != 3 or image.shape[-1] != 3:
         raise ValueError(f"detect_disk: 'image' must be (H, W, 3) RGB, got {tuple(image.shape)}")
