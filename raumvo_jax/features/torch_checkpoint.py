@@ -245,8 +245,7 @@ def _load_legacy(path: pathlib.Path):
                 raise CheckpointError(f"legacy file ends before storage {key}")
             (numel,) = struct.unpack("<q" if little else ">q", head)
             if numel != storage.numel:
-                raise CheckpointError(f"legacy file: storage {key} has {numel} elements, "
-                                      f"the pickle says {storage.numel}")
+                raise CheckpointError(f"legacy file: storage {key} has {numel} elements, the pickle says {storage.numel}")
             need = numel * storage.dtype.itemsize
             raw = f.read(need)
             if len(raw) != need:
