@@ -29,8 +29,7 @@ sys.path.insert(0, os.fspath(pathlib.Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from raumvo_jax.features.disk import detect_disk, disk_variables  # noqa: E402
-from raumvo_jax.features.torch_checkpoint import load_torch_checkpoint  # noqa: E402
+from raumvo_jax.features.disk import WEIGHTS, detect_disk, load_disk_variables  # noqa: E402
 from raumvo_jax.features.weights import weight_file  # noqa: E402
 
 _REFERENCE = textwrap.dedent("""
@@ -78,8 +77,8 @@ def main() -> int:
     parser.add_argument("--json", type=pathlib.Path, default=None, help="also write the results here")
     args = parser.parse_args()
 
-    path = weight_file("disk+lightglue", "disk-depth-save.pth")
-    variables = disk_variables(load_torch_checkpoint(path), source=str(path))
+    path = weight_file(*WEIGHTS)
+    variables = load_disk_variables(path)
     image = _image(args.data)
 
     def port():

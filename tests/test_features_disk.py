@@ -253,17 +253,25 @@ def test_converter_layout_and_refusals():
         disk_variables({"input_proj.weight": np.zeros((256, 128), np.float32)}, source="disk_lightglue.pth")
 
 
+def test_load_disk_variables_missing_weights(tmp_path, monkeypatch):
+    from raumvo_jax.features.weights import WeightsMissing
+
+    monkeypatch.setenv("RAUMVO_WEIGHTS", str(tmp_path))
+    with pytest.raises(WeightsMissing, match=r"run `raumvo weights fetch disk\+lightglue`"):
+        disk.load_disk_variables()
+    with pytest.raises(FileNotFoundError, match=r"absent.pth: checkpoint file not found"):
+        disk.load_disk_variables(tmp_path / "absent.pth")
+
+
 # ----------------------------------------------------------------------------- parity with the reference
 
 def _real_variables():
-    from raumvo_jax.features.torch_checkpoint import load_torch_checkpoint
-    from raumvo_jax.features.weights import WeightsMissing, weight_file
+    from raumvo_jax.features.weights import WeightsMissing
 
     try:
-        path = weight_file("disk+lightglue", "disk-depth-save.pth")
+        return disk.load_disk_variables()
     except WeightsMissing:
         pytest.skip("DISK weights not fetched (run `raumvo weights fetch disk+lightglue`)")
-    return disk_variables(load_torch_checkpoint(path), source=str(path))
 
 
 def _frame(shared_data, file, size):

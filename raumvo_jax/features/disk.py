@@ -43,9 +43,10 @@ import numpy as np
 from raumvo_jax.features.convert import _check, _f32
 from raumvo_jax.features.superpoint import _normalize  # torch's F.normalize
 
-__all__ = ["DISK", "DiskFeatures", "disk_variables", "disk_state_dict_shapes", "detect_disk", "strict_maxima",
-           "select_keypoints", "DIVISOR"]
+__all__ = ["DISK", "DiskFeatures", "disk_variables", "load_disk_variables", "disk_state_dict_shapes", "detect_disk",
+           "strict_maxima", "select_keypoints", "WEIGHTS", "DIVISOR"]
 
+WEIGHTS = ("disk+lightglue", "disk-depth-save.pth")  # (matcher, filename) in raumvo_jax.features.weights
 DIVISOR = 16  # 2 ** (number of up blocks): H and W of the U-Net input must be multiples of it
 _EPS_NORM = 1e-5  # torch.nn.InstanceNorm2d
 _DOWN = (16, 32, 64, 64, 64)
@@ -211,6 +212,17 @@ def disk_variables(state_dict: Mapping[str, np.ndarray], source: str = "state di
         p = f"unet.path_up.{j}.conv"
         params[f"path_up_{j}"] = {"conv": conv(f"{p}.3"), "prelu": {"alpha": _f32(state_dict[f"{p}.1.weight"])}}
     return {"params": params}
+
+
+def load_disk_variables(path=None) -> dict:
+    """:func:`disk_variables` of ``path`` (a ``torch.save`` file), by default the cached
+    ``disk-depth-save.pth`` (``weight_file(*WEIGHTS)``: raises ``WeightsMissing`` naming the fetch
+    command when it is not cached)."""
+    from raumvo_jax.features.torch_checkpoint import load_torch_checkpoint
+    from raumvo_jax.features.weights import weight_file
+
+    path = weight_file(*WEIGHTS) if path is None else path
+    return disk_variables(load_torch_checkpoint(path), source=str(path))
 
 
 def strict_maxima(heatmap, window: int):
