@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from raumvo_jax import f2f
-from raumvo_jax.f2f import _robust, _solve
+from raumvo_jax.f2f import _cost, _robust
 from raumvo_jax.f2f.synthetic import make_two_view_scenes, perturb_rotation, rotation_error_deg
 from raumvo_jax.geometry import so3
 
@@ -116,7 +116,7 @@ def test_compact_cost_equals_eigenvalue_cost_and_gauss_newton_matrix():
     np.testing.assert_allclose(np.abs(epipolar), np.abs(normals @ t), rtol=1e-12, atol=1e-14)
     A = np.asarray(f2f.epipolar_moment(jnp.asarray(fa), jnp.asarray(fb), jnp.asarray(w)))
     np.testing.assert_allclose(E.reshape(9) @ A @ E.reshape(9), cost_direct, rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(_solve._moment_from_epipolar(jnp.asarray(A), jnp.asarray(R))), M_direct, rtol=1e-11, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(_cost.moment_from_epipolar(jnp.asarray(A), jnp.asarray(R))), M_direct, rtol=1e-11, atol=1e-14)
     evals, evecs = np.linalg.eigh(M_direct)
     np.testing.assert_allclose(float(f2f.eigenvalue_cost(jnp.asarray(fa), jnp.asarray(fb), jnp.asarray(R), jnp.asarray(w))), evals[0], rtol=1e-12)
     t_min = evecs[:, 0]
@@ -125,19 +125,19 @@ def test_compact_cost_equals_eigenvalue_cost_and_gauss_newton_matrix():
     # Gauss-Newton matrices agree: compact residuals vs N per-match residuals in the chart.
     L = jnp.linalg.cholesky(jnp.asarray(A) + 1e-9 * jnp.eye(9))
     t0 = jnp.asarray(t)
-    basis = _solve._tangent_basis(t0)
+    basis = _cost.tangent_basis(t0)
     args = (L, jnp.asarray(R), t0, basis)
     y = jnp.asarray(rng.normal(size=5) * 0.05)
 
     def per_match(y):
-        Ry, ty = _solve._chart(y, jnp.asarray(R), t0, basis)
+        Ry, ty = _cost.chart(y, jnp.asarray(R), t0, basis)
         return jnp.sqrt(jnp.asarray(w)) * (jnp.cross(jnp.asarray(fa), jnp.asarray(fb) @ Ry.T) @ ty)
 
     # One jit for all of it: eager jacfwd dispatches (and compiles) every primitive separately.
     @jax.jit
     def quantities(y):
-        return (jax.jacfwd(_solve._residuals)(y, args), jax.jacfwd(per_match)(y), _solve._residuals(y, args),
-                per_match(y), _solve._chart(y, jnp.asarray(R), t0, basis)[1])
+        return (jax.jacfwd(_cost.residuals)(y, args), jax.jacfwd(per_match)(y), _cost.residuals(y, args),
+                per_match(y), _cost.chart(y, jnp.asarray(R), t0, basis)[1])
 
     Jc, Jn, r_c, r_n, t_y = quantities(y)
     np.testing.assert_allclose(np.asarray(Jc.T @ Jc), np.asarray(Jn.T @ Jn), rtol=1e-6, atol=1e-9)
@@ -151,15 +151,15 @@ def test_compact_cost_equals_eigenvalue_cost_and_gauss_newton_matrix():
 
 
 def test_translation_origin_is_the_linear_essential_matrix_translation(clean_scenes, scenes):
-    """The plain solve's chart origin (``_solve._epipolar_translation``), from a start
+    """The plain solve's chart origin (``_cost.epipolar_translation``), from a start
     10 deg off (where the eigenvector of M(R0) is tens of degrees off): the translation
     of the linear (8-point) essential matrix. Reference: numpy's smallest eigenvector of
     A and the left null vector of that E by SVD; noise-free it is the true translation."""
 
     def origin(A, R0):
-        t_M = jnp.linalg.eigh(_solve._moment_from_epipolar(A, R0))[1][:, 0]
-        L = _solve._ridged_cholesky(A, lambda x: x)
-        return _solve._epipolar_translation(L, so3.hat(t_M) @ R0, t_M)
+        t_M = jnp.linalg.eigh(_cost.moment_from_epipolar(A, R0))[1][:, 0]
+        L = _cost.ridged_cholesky(A, lambda x: x)
+        return _cost.epipolar_translation(L, so3.hat(t_M) @ R0, t_M)
 
     def angle_deg(u, v):
         return np.degrees(np.arccos(np.minimum(1.0, np.abs(np.sum(u * v, -1)))))

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from raumvo_jax.f2f import baselines
-from raumvo_jax.f2f._solve import _KERNEL_CONSTANT, _MAD_TO_SIGMA, Robust, _robust_factors
+from raumvo_jax.f2f._robust import KERNEL_CONSTANT, MAD_TO_SIGMA, Robust, robust_factors
 from raumvo_jax.f2f.synthetic import make_two_view_scenes, rotation_error_deg
 
 
@@ -55,16 +55,16 @@ def test_robust_factors_closed_form():
 
     r = jnp.asarray([0.0, 0.001, -0.002, 0.01, 0.5, 7.0])
     valid = jnp.asarray([True, True, True, True, True, False])
-    sigma = _MAD_TO_SIGMA * 0.002  # median |r| over the five valid entries
+    sigma = MAD_TO_SIGMA * 0.002  # median |r| over the five valid entries
     for kernel in ("cauchy", "huber"):
-        got = np.asarray(_robust_factors(r, valid, Robust(kernel)))
-        c = _KERNEL_CONSTANT[kernel] * sigma
+        got = np.asarray(robust_factors(r, valid, Robust(kernel)))
+        c = KERNEL_CONSTANT[kernel] * sigma
         a = np.abs(np.asarray(r))
         want = 1 / (1 + (a / c) ** 2) if kernel == "cauchy" else np.minimum(1.0, c / np.maximum(a, 1e-300))
         want[~np.asarray(valid)] = 0.0
         np.testing.assert_allclose(got, want, rtol=1e-12)
-    fixed = np.asarray(_robust_factors(r, valid, Robust("cauchy", scale=0.01)))
-    np.testing.assert_allclose(fixed[3], 1 / (1 + (0.01 / (_KERNEL_CONSTANT["cauchy"] * 0.01)) ** 2))
+    fixed = np.asarray(robust_factors(r, valid, Robust("cauchy", scale=0.01)))
+    np.testing.assert_allclose(fixed[3], 1 / (1 + (0.01 / (KERNEL_CONSTANT["cauchy"] * 0.01)) ** 2))
 
 
 def test_opencv_failures_are_failed_estimates_not_errors(scene, monkeypatch):

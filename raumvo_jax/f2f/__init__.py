@@ -12,21 +12,21 @@ Public API (stable; names may grow):
   :func:`moment_matrix`, :func:`eigenvalue_cost`;
 - two-view baselines (OpenCV) in :mod:`raumvo_jax.f2f.baselines`; synthetic
   scenes in :mod:`raumvo_jax.f2f.synthetic`.
+
+Layout (private modules, split by concern as optimistix splits a solver): ``_cost`` (the cost,
+moment matrices, compact residuals, tangent chart), ``_solver`` (Levenberg-Marquardt, trust
+region, adjoints), ``_robust`` (consensus and IRLS rounds, :class:`Robust`), ``_result``
+(:class:`F2FResult` and its flags), ``_inputs`` (argument checks, input clean-up), ``_starts``,
+``_bearings``, ``_solve`` (:func:`solve_f2f`) and ``_matches`` (:func:`solve_matches`).
 """
 
 from raumvo_jax.f2f._bearings import bearings_from_matches, weights_from_confidence
+from raumvo_jax.f2f._cost import eigenvalue_cost, epipolar_moment, moment_matrix
 from raumvo_jax.f2f._matches import ROBUST_MODES, check_robust, solve_matches
-from raumvo_jax.f2f._solve import (
-    F2FResult,
-    Robust,
-    constant_motion_start,
-    eigenvalue_cost,
-    epipolar_moment,
-    identity_start,
-    moment_matrix,
-    rotation_start,
-    solve_f2f,
-)
+from raumvo_jax.f2f._result import F2FResult
+from raumvo_jax.f2f._robust import Robust
+from raumvo_jax.f2f._solve import solve_f2f
+from raumvo_jax.f2f._starts import constant_motion_start, identity_start, rotation_start
 
 __all__ = [
     "ROBUST_MODES",

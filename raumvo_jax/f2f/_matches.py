@@ -5,7 +5,9 @@ from __future__ import annotations
 import jax
 
 from raumvo_jax.f2f._bearings import bearings_from_matches
-from raumvo_jax.f2f._solve import KERNELS, F2FResult, solve_f2f
+from raumvo_jax.f2f._result import F2FResult
+from raumvo_jax.f2f._robust import KERNELS
+from raumvo_jax.f2f._solve import solve_f2f
 
 __all__ = ["ROBUST_MODES", "check_robust", "solve_matches"]
 

@@ -70,6 +70,7 @@ def make_two_view_scenes(
     motion: str = "random",
     noise_px: float = 0.0,
     outlier_fraction: float = 0.0,
+    structure: str = "volume",
 ) -> TwoViewScenes:
     """B scenes of ``num_points`` matches each.
 
@@ -80,9 +81,16 @@ def make_two_view_scenes(
     lateral and vertical noise) or ``"rotation"`` (no translation).
     Points: pixel uniform in image a, depth uniform in [min_depth, max_depth],
     kept when they project into image b in front of it.
+    structure: ``"volume"`` (the depths above) or ``"plane"`` (every point on one
+    plane per scene, ``n . X_a = d`` with ``d`` the mean of the depth range and
+    the unit normal ``n`` tilted from the optical axis by up to 35 degrees, so
+    that ``n . ray > 0`` over the whole image; a
+    degenerate structure for the linear 8-point essential matrix).
     """
     if motion not in ("random", "car", "rotation"):
         raise ValueError(f"make_two_view_scenes: argument 'motion' must be 'random', 'car' or 'rotation', got {motion!r}")
+    if structure not in ("volume", "plane"):
+        raise ValueError(f"make_two_view_scenes: argument 'structure' must be 'volume' or 'plane', got {structure!r}")
     K1 = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
     K = np.broadcast_to(K1, (batch, 3, 3)).copy()
     if motion == "car":
@@ -95,6 +103,12 @@ def make_two_view_scenes(
         R = so3.exp(angle[:, None] * _random_axes(rng, batch))
         t = translation_norm * _random_axes(rng, batch) if motion == "random" else np.zeros((batch, 3))
 
+    if structure == "plane":
+        tilt = rng.uniform(-0.5, 0.5, (batch, 2))
+        normals = np.concatenate([tilt, np.ones((batch, 1))], -1)
+        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+        plane_distance = 0.5 * (min_depth + max_depth)
+
     kpa = np.zeros((batch, num_points, 2))
     kpb = np.zeros((batch, num_points, 2))
     pts = np.zeros((batch, num_points, 3))
@@ -106,7 +120,10 @@ def make_two_view_scenes(
             m = 4 * num_points
             uv = np.stack([rng.uniform(0, width - 1, m), rng.uniform(0, height - 1, m)], -1)
             depth = rng.uniform(min_depth, max_depth, m)
-            Xa = np.stack([(uv[:, 0] - K1[0, 2]) / focal, (uv[:, 1] - K1[1, 2]) / focal, np.ones(m)], -1) * depth[:, None]
+            ray = np.stack([(uv[:, 0] - K1[0, 2]) / focal, (uv[:, 1] - K1[1, 2]) / focal, np.ones(m)], -1)
+            if structure == "plane":
+                depth = plane_distance / (ray @ normals[i])
+            Xa = ray * depth[:, None]
             Xb = (Xa - t[i]) @ R[i]  # R^T (X_a - t)
             ok = Xb[:, 2] > 0.5
             ub = focal * Xb[:, 0] / np.where(ok, Xb[:, 2], 1) + K1[0, 2]
