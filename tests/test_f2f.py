@@ -510,3 +510,127 @@ def test_argument_errors():
         f2f.solve_f2f(fa, fa, R0, robust=3)
     with pytest.raises(ValueError, match="'kernel'"):
         f2f.Robust("tukey")
+
+
+# ----------------------------------------------------------------------------
+# optimistix's private state, relied on by raumvo_jax.f2f._solver.
+
+
+def _field_names(obj):
+    import dataclasses
+
+    return {f.name for f in dataclasses.fields(obj)}
+
+
+def _require_fields(obj, names, where):
+    missing = sorted(set(names) - _field_names(obj))
+    if missing:
+        pytest.fail(
+            f"optimistix changed: {where} ({type(obj).__qualname__}) has no field(s) {missing}; "
+            f"raumvo_jax.f2f._solver reads or writes them (fields now: {sorted(_field_names(obj))}). "
+            "Adapt LevenbergMarquardt/TrustRegion or pin optimistix in pyproject.toml to the tested version."
+        )
+
+
+def test_optimistix_private_fields():
+    """The fields of optimistix's solver state that the F2F solver reads and writes, after one step."""
+    import inspect
+
+    import equinox.internal as eqxi
+    import optimistix as optx
+
+    from raumvo_jax.f2f import _solver
+
+    solver = _solver.LevenbergMarquardt(1e-5, 1e-5, stall_factor=4.0)
+    _require_fields(solver, ["rtol", "atol", "search", "descent", "stall_factor"], "LevenbergMarquardt")
+    assert solver.stall_factor == 4.0 and isinstance(solver.search, _solver.TrustRegion)
+
+    def fn(y, args):
+        return jnp.stack([y[0] - 1.0, 2.0 * (y[1] + 0.5), y[0] * y[1]]), None  # (residual, aux), as optimistix calls it
+
+    y0 = jnp.zeros(2)
+    f_struct = jax.ShapeDtypeStruct((3,), y0.dtype)
+    state = solver.init(fn, y0, None, {}, f_struct, None, frozenset())
+    y, state, _ = solver.step(fn, y0, None, {}, state, frozenset())
+    _require_fields(state, ["y_eval", "f_info", "terminate", "search_state"], "the Gauss-Newton solver state")
+    _require_fields(state.f_info, ["residual", "jac"], "state.f_info")
+    _require_fields(state.search_state, ["step_size"], "the trust-region state")
+    assert callable(getattr(state.f_info.jac, "mv", None)), "optimistix changed: state.f_info.jac has no .mv"
+    assert state.search_state.step_size.dtype == y0.dtype
+    assert state.terminate.shape == () and state.y_eval.shape == y.shape
+    params = list(inspect.signature(optx.AbstractAdjoint.apply).parameters)
+    assert params == ["self", "primal_fn", "rewrite_fn", "inputs", "tags"], f"optimistix changed: AbstractAdjoint.apply{params}"
+    assert "kind" in inspect.signature(eqxi.while_loop).parameters, "equinox changed: equinox.internal.while_loop has no 'kind'"
+    assert hasattr(optx.RESULTS, "nonlinear_max_steps_reached"), "optimistix changed: RESULTS.nonlinear_max_steps_reached"
+
+
+# ----------------------------------------------------------------------------
+# Flags on the hard cases (issue 17): pure rotation, planes, tiny baselines.
+
+
+def _flag_case(dtype, seed, **scene):
+    """(scenes, result) of the default solve (float64: the shared compiled program) from 3 degrees off."""
+    sc = make_two_view_scenes(B, N, rng=np.random.default_rng(seed), **scene)
+    fa, fb = _bearings(sc)
+    R0 = perturb_rotation(sc.R_a_b, 3.0, np.random.default_rng(seed + 1))
+    if dtype == np.float64:
+        return sc, jax.device_get(_run(fa, fb, R0)[0])
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return sc, jax.device_get(f2f.solve_f2f(f32(fa), f32(fb), f32(R0), adjoint="stop"))
+
+
+def _ratio_reference(fa, fb, R):
+    """Two smallest eigenvalues' ratio of M(R) in float64 numpy, in [0, 1]."""
+    fa, fb, R = (np.asarray(x, np.float64) for x in (fa, fb, R))
+    n = np.cross(fa, np.einsum("bij,bnj->bni", R, fb))
+    ev = np.linalg.eigvalsh(np.einsum("bni,bnj->bij", n, n))
+    return np.clip(np.maximum(ev[:, 0], 0) / ev[:, 1], 0, 1)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_flags_noise_free_pure_rotation(dtype):
+    """Rotation valid (docs/INTERFACES.md), translation undefined so never valid, ratio in [0, 1]."""
+    sc, res = _flag_case(dtype, 30, motion="rotation")
+    assert np.all(res.rotation_valid), res.rotation_valid
+    assert not np.any(res.translation_valid) and not np.any(res.success)
+    ratio = np.asarray(res.eigenvalue_ratio)
+    assert np.all((ratio >= 0) & (ratio <= 1)), ratio
+    assert np.all(rotation_error_deg(res.rotation, sc.R_a_b) < (1e-3 if dtype == np.float32 else 1e-6))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_flags_noise_free_plane_not_valid(dtype):
+    """A plane seen with translation: two motions fit exactly (A has three zero eigenvalues), none flagged."""
+    sc, res = _flag_case(dtype, 32, structure="plane")
+    fa, fb = (np.asarray(x, np.float64) for x in _bearings(sc))
+    phi = (fa[..., :, None] * fb[..., None, :]).reshape(B, N, 9)
+    a = np.linalg.eigvalsh(np.einsum("bni,bnj->bij", phi, phi) / N)
+    assert np.all(a[:, 2] < 1e-12 * a[:, 8]) and np.all(a[:, 3] > 1e-8 * a[:, 8])  # rank 6: the reason
+    assert not np.any(res.rotation_valid) and not np.any(res.translation_valid) and not np.any(res.success)
+    ratio = np.asarray(res.eigenvalue_ratio)
+    assert np.all((ratio >= 0) & (ratio <= 1)), ratio
+
+
+def test_flags_tiny_baseline():
+    """1 cm at 4-40 m, noise-free: float64 resolves the translation, float32 (below its rounding) does not."""
+    sc, res64 = _flag_case(np.float64, 34, translation_norm=0.01)
+    t_gt = sc.t_a_b / np.linalg.norm(sc.t_a_b, axis=-1, keepdims=True)
+    ok = np.asarray(res64.translation_valid)
+    assert np.sum(ok) >= B - 1, ok
+    assert np.all(np.sum(np.asarray(res64.translation)[ok] * t_gt[ok], -1) > np.cos(np.deg2rad(1.0)))
+    _, res32 = _flag_case(np.float32, 34, translation_norm=0.01)
+    assert not np.any(res32.translation_valid)
+    valid = np.asarray(res32.rotation_valid)
+    assert np.sum(valid) >= B - 1, valid
+    # With the translation unresolved the rotation is known up to the parallax it can absorb:
+    # the baseline's angle at the nearest depth, 0.01 / 4 rad (0.14 degrees).
+    parallax_deg = np.rad2deg(0.01 / 4.0)
+    assert np.all(rotation_error_deg(np.asarray(res32.rotation, np.float64)[valid], sc.R_a_b[valid]) < parallax_deg)
+
+
+def test_eigenvalue_ratio_matches_float64_reference():
+    """On noisy general and pure-rotation scenes the ratio is that of M(R) at the returned R."""
+    for seed, scene in ((36, dict(noise_px=1.0)), (38, dict(motion="rotation", noise_px=1.0))):
+        sc, res = _flag_case(np.float64, seed, **scene)
+        fa, fb = _bearings(sc)
+        np.testing.assert_allclose(np.asarray(res.eigenvalue_ratio), _ratio_reference(fa, fb, res.rotation), rtol=1e-6, atol=1e-12)

@@ -12,6 +12,16 @@ from raumvo_jax.geometry import so3
 
 __all__ = ["F2FResult"]
 
+# Rounding floors of the moments, in units of eps * (total weight). The computed
+# eigenvalues of a moment that is exactly zero (M(R) of a noise-free pure rotation) or
+# exactly singular (A of a plane) come out within about 1 eps * total weight of zero
+# (measured: docs/notes/issue-17-f2f.md): ZERO_FLOOR, with a margin, tells "exactly zero"
+# (it must stay below the smallest noise eigenvalues: 1 px noise gives about 20 eps in
+# float32). A translation direction whose eigenvalue gap is k times the rounding error
+# is uncertain by about 1/k radians: DIRECTION_FLOOR = 64 keeps that below 1 degree.
+ZERO_FLOOR = 8.0
+DIRECTION_FLOOR = 64.0
+
 
 class F2FResult(NamedTuple):
     """Batched result of :func:`solve_f2f` (every field has the batch axis B first).
@@ -22,15 +32,22 @@ class F2FResult(NamedTuple):
         smallest eigenvalue), sign fixed by cheirality over all matches.
     min_eigenvalue: (B,) smallest eigenvalue of ``M(R)`` at the solution
         (``sum_i w_i (t . n_i)^2``, with the final robust weights if any).
-    eigenvalue_ratio: (B,) smallest / middle eigenvalue of ``M(R)``: near 0
-        for a well-posed translation, large (order 0.1-1) without translation
-        (pure rotation) or in degenerate scenes.
+    eigenvalue_ratio: (B,) smallest / middle eigenvalue of ``M(R)``, in [0, 1]:
+        near 0 for a well-posed translation, large (order 0.1-1) without
+        translation (pure rotation) or in degenerate scenes; 1 when the middle
+        eigenvalue is not positive.
     num_steps: (B,) int32 LM steps (summed over robust rounds).
     success: (B,) bool, strict: ``rotation_valid`` and ``translation_valid``.
-    rotation_valid: (B,) bool: at least ``min_matches`` valid matches, the
-        solver converged, all outputs and the start finite. A pure rotation
-        (no translation) has a valid rotation but no valid translation.
-    translation_valid: (B,) bool: ``rotation_valid`` and
+    rotation_valid: (B,) bool: at least ``min_matches`` valid matches, all
+        outputs and the start finite, and the rotation determined: the solver
+        converged, or, in a degenerate scene (``A`` with three zero eigenvalues:
+        a plane or a pure rotation without noise, or fewer than 7 independent
+        matches), the data fit a pure rotation (then it is valid even where LM
+        ran to ``max_steps``; a plane seen with translation, where two motions
+        fit exactly, is not valid).
+    translation_valid: (B,) bool: ``rotation_valid``, the scene not degenerate,
+        the middle eigenvalue of ``M(R)`` above the rounding floor (a pure
+        rotation's translation is undefined) and
         ``eigenvalue_ratio < max_eigenvalue_ratio``.
     num_valid: (B,) int32 matches with finite, non-zero bearings and weight > 0.
     """
@@ -45,6 +62,7 @@ class F2FResult(NamedTuple):
     rotation_valid: jax.Array
     translation_valid: jax.Array
     num_valid: jax.Array
+
 
 def pair_result(fa, fb, A_final, w_final, R, t, ok, steps, *, num_valid, start_finite, min_matches, max_ratio):
     """The :class:`F2FResult` fields of one pair (no batch axis) at the solution ``(R, t)``.
@@ -61,7 +79,29 @@ def pair_result(fa, fb, A_final, w_final, R, t, ok, steps, *, num_valid, start_f
     evals = jnp.linalg.eigvalsh(jax.lax.stop_gradient(M))
     lam_min = t @ M @ t  # = evals[0] at the optimum, differentiable
     lam_mid = evals[1]
-    ratio = jnp.where(lam_mid > 0, evals[0] / jnp.where(lam_mid > 0, lam_mid, 1.0), jnp.ones_like(lam_mid))
+    # The ratio of the two smallest eigenvalues, in [0, 1]: a rounding-negative
+    # smallest eigenvalue counts as 0, and a pair whose middle one is not positive
+    # (no translation information at all) gets 1.
+    ratio = jnp.where(lam_mid > 0, jnp.maximum(evals[0], 0.0) / jnp.where(lam_mid > 0, lam_mid, 1.0), jnp.ones_like(lam_mid))
+    ratio = jnp.clip(ratio, 0.0, 1.0)
+
+    # Degenerate scenes: A with three zero eigenvalues (at the rounding level, ZERO_FLOOR),
+    # as for a plane or a pure rotation (every E = [t]_x H fits, H the homography), or
+    # too few independent matches. There the rotation is known only if the data are a
+    # pure rotation. The three E_k = [e_k]_x R are orthogonal with |E_k|_F^2 = 2, so
+    # trace M(R) = sum_k vec(E_k)^T A vec(E_k) >= 2 (a_1 + a_2 + a_3) (Ky Fan), with
+    # equality when they span A's null space: within a factor 2 of that bound, R
+    # explains the data as a pure rotation. Otherwise (a plane seen with translation)
+    # two motions fit exactly and neither is flagged. In a degenerate scene this
+    # replaces LM's convergence flag (on a pure rotation its translation coordinates
+    # have no curvature and may wander until max_steps).
+    unit = jnp.finfo(dtype).eps * jax.lax.stop_gradient(jnp.sum(w_final))
+    a = jnp.maximum(jnp.linalg.eigvalsh(jax.lax.stop_gradient(A_final)), 0.0)
+    degenerate = a[2] <= ZERO_FLOOR * unit
+    pure_rotation = jnp.trace(jax.lax.stop_gradient(M)) <= 4.0 * jnp.sum(a[:3]) + ZERO_FLOOR * unit
+    # The translation needs lam_mid above the rounding floor: below it the direction
+    # of the smallest eigenvector is rounding noise (DIRECTION_FLOOR).
+    observable = lam_mid > DIRECTION_FLOOR * unit
 
     # Cheirality: majority (weighted) vote over all matches on the sign of both depths.
     # With n = f_a x R f_b the depths' signs are those of (t x R f_b) . n and
@@ -78,8 +118,8 @@ def pair_result(fa, fb, A_final, w_final, R, t, ok, steps, *, num_valid, start_f
     t = jnp.where(vote < 0, -t, t)
 
     finite = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t)) & jnp.isfinite(lam_min) & jnp.isfinite(ratio)
-    rotation_valid = ok & finite & start_finite & (num_valid >= min_matches)
-    translation_valid = rotation_valid & (ratio < max_ratio) & (lam_mid > 0)
+    rotation_valid = jnp.where(degenerate, pure_rotation, ok) & finite & start_finite & (num_valid >= min_matches)
+    translation_valid = rotation_valid & ~degenerate & observable & (ratio < max_ratio)
 
     eye = jnp.eye(3, dtype=dtype)
     R = jnp.where(finite, R, eye)
