@@ -19,7 +19,11 @@ def float_dtype(*arrays):
 
 
 def check_arguments(name, bearings_a, bearings_b, R_init, weights, *, adjoint, adjoints, max_steps, min_matches):
-    """ValueError naming the argument unless the shapes ((B, N, 3) twice, (B, 3, 3), (B, N) or None) and options fit."""
+    """ValueError naming the argument unless shapes and options fit.
+
+    bearings_a, bearings_b: (B, N, 3); R_init: (B, 3, 3); weights: (B, N) or None; adjoint one of
+    ``adjoints``; max_steps and min_matches integers >= 1.
+    """
     if adjoint not in adjoints:
         raise ValueError(f"{name}: argument 'adjoint' must be one of {adjoints}, got {adjoint!r}")
     if not (isinstance(max_steps, (int, np.integer)) and max_steps >= 1):
