@@ -4,7 +4,8 @@ Compiles are the cost here (optimistix's LM takes seconds to compile), so all
 float64 tests share one shape (B = 8 pairs, N = 40 matches) and five compiled
 programs: the implicit-adjoint jit(vmap(value_and_grad)) (most tests), its
 batched-grad twin, the 3-step unrolled one, the float32 "stop" one and the
-robust forward solve (also used for the eager warning).
+robust forward solve (also used for the eager warning); the flag tests add the
+float32 forward solve.
 """
 
 from __future__ import annotations
