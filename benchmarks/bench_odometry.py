@@ -120,15 +120,15 @@ def _model(checkpoint, size):
     """``load_model(checkpoint)``, or fresh weights of the paper's networks at ``size``."""
     import jax
 
-    from raumvo_jax.train import create_train_state, load_config, model_from_state
+    from raumvo_jax import configs
+    from raumvo_jax.train import create_train_state, model_from_state
 
     if checkpoint is not None:
         from raumvo_jax.train import load_model
 
         return load_model(checkpoint, "raumvo")
-    config = load_config(REPO / "experiments" / "configs" / "paper.py")
-    config["data"]["image_size"] = [int(size[0]), int(size[1])]
-    state = create_train_state(jax.random.key(0), config)
+    config = configs.load("paper", [f"data.image_size={int(size[0])},{int(size[1])}"])
+    state = create_train_state(jax.random.key(0), config.model, config.optim, config.data.image_size)
     return model_from_state(config, state.params, state.batch_stats, which="fresh")
 
 

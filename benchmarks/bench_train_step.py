@@ -50,7 +50,7 @@ sys.path.insert(0, {repo!r})
 import jax, jax.numpy as jnp, numpy as np
 jax.config.update("jax_compilation_cache_dir", {cache!r})
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-from raumvo_jax.train.config import load_config, apply_overrides
+from raumvo_jax import configs
 from raumvo_jax.train.state import create_train_state
 from raumvo_jax.train.step import make_train_step, make_loss_fn
 sys.path.insert(0, os.path.join({repo!r}, "tests"))
@@ -71,16 +71,16 @@ def timed(fn, n):
         wall.append(time.perf_counter() - w); cpu.append(time.process_time() - c)
     return wall, cpu
 
-config = apply_overrides(load_config(os.path.join({repo!r}, "experiments/configs/paper.py")), {overrides!r})
+config = configs.load("paper", {overrides!r})
 phase = {phase}
 if phase == 2:
     try:
         import raumvo_jax.f2f  # noqa: F401
     except ImportError:
-        config = apply_overrides(config, ["loss.rotation=0.0"])
+        config = configs.apply_overrides(config, ["loss.rotation=0.0"])
 batch = {{k: jnp.asarray(v) for k, v in random_batch(config, batch_size={batch}).items()}}
-state = create_train_state(jax.random.key(0), config)
-step = make_train_step(config, phase)
+state = create_train_state(jax.random.key(0), config.model, config.optim, config.data.image_size)
+step = make_train_step(config.model, config.loss, config.f2f, phase)
 w, c = time.perf_counter(), time.process_time()
 state, m = step(state, batch); jax.block_until_ready(m)
 result = {{"compile_s": time.perf_counter() - w, "compile_cpu_s": time.process_time() - c}}
@@ -100,7 +100,7 @@ result["loss"] = float(m["loss"]); result["metrics"] = {{k: float(v) for k, v in
 if {breakdown}:
     from raumvo_jax.train.state import make_models
     from raumvo_jax.nets import disparity_to_depth
-    depth_net, pose_net = make_models(config["model"])
+    depth_net, pose_net = make_models(config.model)
     st = box[0]
     images, aug = batch["images"], batch["images_aug"]
     b = images.shape[0]
@@ -109,7 +109,7 @@ if {breakdown}:
     pa = jnp.concatenate([aug[:, 0], aug[:, 1]]); pb = jnp.concatenate([aug[:, 1], aug[:, 2]])
     pose_fwd = jax.jit(lambda p, s, x, y: pose_net.apply({{"params": p, "batch_stats": s}}, x, y, train=True,
                                                         mutable=["batch_stats"]))
-    loss_fn = make_loss_fn(config, phase)
+    loss_fn = make_loss_fn(config.model, config.loss, config.f2f, phase)
     loss_fwd = jax.jit(loss_fn)
     grad = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
     from raumvo_jax.losses import triplet_losses

@@ -53,7 +53,7 @@ WORLDS = {
 
 
 def config_path(name: str) -> pathlib.Path:
-    """``experiments/configs/NAME.py`` (the training configs, ``get_config() -> dict``)."""
+    """``experiments/configs/NAME.py``: the packaged training config NAME (``raumvo_jax.configs.load`` reads it)."""
     return HERE / "configs" / f"{name}.py"
 
 

@@ -37,13 +37,13 @@ CONFIG = {
 }
 
 
-def _train_config(setup, world: dict, config: dict) -> dict:
-    from raumvo_jax.train.config import load_config
+def _train_config(setup, world: dict, config: dict):
+    from raumvo_jax import configs
 
-    train_config = load_config(_common.config_path(world["train_config"]))
-    train_config["data"]["image_size"] = list(_common.image_size(setup))
-    train_config["seed"] = int(config["seed"])
-    return train_config
+    train_config = configs.load(world["train_config"])
+    train_config.data.image_size = list(_common.image_size(setup))
+    train_config.seed = int(config["seed"])
+    return configs.validate(train_config)
 
 
 def _pose_grad_norm_fn(train_config):
@@ -53,7 +53,7 @@ def _pose_grad_norm_fn(train_config):
 
     from raumvo_jax.train.step import make_loss_fn
 
-    loss_fn = make_loss_fn(train_config, phase=2)
+    loss_fn = make_loss_fn(train_config.model, train_config.loss, train_config.f2f, phase=2)
 
     def rotation_term(params, batch_stats, batch, rng):
         _, (terms, _) = loss_fn(params, batch_stats, batch, rng)
@@ -84,8 +84,9 @@ def main(argv=None, config=CONFIG) -> dict:
     # (same config, same shapes) are the ones used here.
     mesh = make_mesh()
     batches = [shard_batch(b, mesh) for b in batches]
-    state = replicate(create_train_state(jax.random.key(config["seed"]), train_config), mesh)
-    step1 = make_train_step(train_config, phase=1)
+    state = replicate(create_train_state(jax.random.key(config["seed"]), train_config.model, train_config.optim,
+                                         train_config.data.image_size), mesh)
+    step1 = make_train_step(train_config.model, train_config.loss, train_config.f2f, phase=1)
     for batch in batches[: config["warmup_steps"]]:
         state, _ = step1(state, batch)
     warm = jax.device_get(state)  # the shared start of the three runs
@@ -93,8 +94,8 @@ def main(argv=None, config=CONFIG) -> dict:
     curves, final = {}, {}
     for adjoint in config["adjoints"]:
         cfg = copy.deepcopy(train_config)
-        cfg["f2f"]["adjoint"] = adjoint
-        step2 = make_train_step(cfg, phase=2)
+        cfg.f2f.adjoint = adjoint
+        step2 = make_train_step(cfg.model, cfg.loss, cfg.f2f, phase=2)
         grad_norm = _pose_grad_norm_fn(cfg)
         state = replicate(warm, mesh)
         record = {"step": [], "loss": [], "rotation": [], "photometric": [], "f2f_success": [], "seconds": [],
@@ -118,7 +119,7 @@ def main(argv=None, config=CONFIG) -> dict:
         host = jax.device_get(state)
         model = model_from_state(cfg, host.params, host.batch_stats, which=f"ablation_{adjoint}")
         label = f"RAUM-VO ({adjoint})"
-        results = _common.run_modes(setup, {label: {"mode": "raumvo", "max_matches": int(cfg["data"]["max_matches"])}},
+        results = _common.run_modes(setup, {label: {"mode": "raumvo", "max_matches": cfg.data.max_matches}},
                                     model=model)
         final[adjoint] = _common.score_runs(setup, results)[label]
 

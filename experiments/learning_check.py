@@ -13,6 +13,7 @@ Prints a table and one JSON line.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -34,6 +35,7 @@ def main(argv=None) -> int:
 
     from raumvo_jax import odometry
     from raumvo_jax._atomic import atomic_write_text
+    from raumvo_jax._epoch_eval import odometry_settings
     from raumvo_jax.data import open_kitti_sequence, split_names
     from raumvo_jax.eval import average_metrics, evaluate_sequence
     from raumvo_jax.features.cache import load_match_cache
@@ -74,8 +76,9 @@ def main(argv=None) -> int:
         per_seq, used = {}, []
         for seq in sequences:
             seq_mode = mode if seq.name in caches else "pose_net"
-            changes = {} if args.f2f_robust is None else {"f2f_robust": args.f2f_robust}
-            settings = odometry.OdometrySettings.from_training_config(model.config, mode=seq_mode, **changes)
+            settings = odometry_settings(model.config, seq_mode)
+            if args.f2f_robust is not None:
+                settings = dataclasses.replace(settings, f2f_robust=args.f2f_robust)
             result = odometry.run_sequence(seq, model, settings, match_cache=caches.get(seq.name), progress=False)
             per_seq[seq.name] = scores(seq, result.T_w_cam)
             if mode == "raumvo":

@@ -21,7 +21,7 @@ from raumvo_jax._version import __version__
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("raumvo_jax.data._cli", "render a synthetic KITTI-like dataset (images, depth, poses) in the KITTI layout"),
     "match": ("raumvo_jax.features._cli", "match consecutive frames of KITTI-layout sequences into a match cache"),
-    "train": ("raumvo_jax.train._cli", "train the depth and pose networks (two phases: Simple-Mono-VO, RAUM-VO) from a config"),
+    "train": ("raumvo_jax._train_cli", "train the depth and pose networks (two phases: Simple-Mono-VO, RAUM-VO) from a config"),
     "odometry": ("raumvo_jax._odometry_cli", "run a checkpoint over sequences: trajectories (KITTI + TUM) and diagnostics"),
     "evaluate": ("raumvo_jax.eval._cli", "KITTI odometry metrics (t_err, r_err, ATE, RPE), tables and plots of predicted trajectories"),
     "demo": ("raumvo_jax.demo", "the whole pipeline on a small synthetic world in minutes: table and plot"),

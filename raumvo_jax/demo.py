@@ -108,7 +108,7 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], train_minutes: 
     steps = max(4, int(round(train_minutes * 60.0 / DEMO["seconds_per_step"])))
     t0 = _stage(3, f"training a small model: {steps} steps, about {train_minutes:g} minutes here "
                    f"(phase 1, then phase 2 with the F2F rotation loss)")
-    train_small(world, checkpoint, train_names, _config_path(DEMO["train_config"]), overrides=list(DEMO["train_overrides"]) + list(train_overrides),
+    train_small(world, checkpoint, train_names, DEMO["train_config"], overrides=list(DEMO["train_overrides"]) + list(train_overrides),
                 image_size=size, steps=steps, epochs=4, progress=progress)
     timings["train_s"] = time.perf_counter() - t0
 
@@ -200,43 +200,36 @@ def match_world(root, names, size, matcher: str = "sift", progress: bool = True)
     return [str(build_match_cache(str(root), name, m, image_size=tuple(size), progress=progress)) for name in names]
 
 
-def train_small(root, workdir, train_names, config_path, *, overrides=(), image_size=None, steps: int | None = None,
+def train_small(root, workdir, train_names, config, *, overrides=(), image_size=None, steps: int | None = None,
                 epochs: int = 4, progress: bool = True) -> dict:
     """A short two-phase run of ``raumvo_jax.train.train`` on ``root``'s ``train_names``.
 
-    config_path: a config file (``experiments/configs/*.py``); overrides: ``key=value``
-    strings; image_size: (W, H) network input (default: the config's). ``steps``: total
+    config: a packaged config name (``"cpu_small"``) or a config file
+    (:func:`raumvo_jax.configs.load`); overrides: ``key=value`` strings (typed as
+    ``--config.key=value``); image_size: (W, H) network input (default: the config's). ``steps``: total
     optimiser steps, split evenly over ``epochs`` epochs, the first half phase 1 and the rest
     phase 2 (default: the config's own epochs). Each epoch ends with odometry on the training
     sequences, which picks the ``simple_mono_vo`` and ``raumvo`` checkpoints. A finished run
     with the same config in ``workdir`` is reused as it is (``train`` resumes).
     """
-    from raumvo_jax.train import apply_overrides, load_config, train
+    from raumvo_jax import configs
+    from raumvo_jax._epoch_eval import train_evaluated
 
-    config = apply_overrides(load_config(config_path), list(overrides))
-    config["data"]["train_sequences"] = list(train_names)
-    config["data"]["test_sequences"] = []
+    config = configs.load(config, list(overrides))
+    config.data.train_sequences = list(train_names)
+    config.data.test_sequences = []
     # The config's per-epoch odometry may name sequences of its own world (cpu_small: 00-02):
     # keep those this world trains on, else evaluate on all of them.
-    chosen = [n for n in (config["eval"].get("sequences") or []) if n in config["data"]["train_sequences"]]
-    config["eval"]["sequences"] = chosen or None
+    chosen = [n for n in (config.eval.sequences or []) if n in config.data.train_sequences]
+    config.eval.sequences = chosen or None
     if image_size is not None:
-        config["data"]["image_size"] = [int(image_size[0]), int(image_size[1])]
+        config.data.image_size = [int(image_size[0]), int(image_size[1])]
     if steps is not None:
         if epochs < 2:
             raise ValueError(f"train_small: 'epochs' must be >= 2 (one per phase), got {epochs}")
         per_epoch = max(1, -(-int(steps) // int(epochs)))
-        config["train"].update(samples_per_epoch=per_epoch * int(config["train"]["batch_size"]),
-                               max_epochs=int(epochs), phase2_mode="epoch", phase2_epoch=int(epochs) // 2)
-    return train(config, str(root), str(workdir), progress=progress)
-
-
-def _config_path(name: str) -> pathlib.Path:
-    """``experiments/configs/NAME.py`` of this checkout, or the copy installed with the package."""
-    here = pathlib.Path(__file__).resolve().parent
-    for candidate in (here.parent / "experiments" / "configs" / f"{name}.py", here / "configs" / f"{name}.py"):
-        if candidate.is_file():
-            return candidate
-    raise FileNotFoundError(f"training config {name!r} not found (looked in experiments/configs/)")
+        config.train.update(samples_per_epoch=per_epoch * config.train.batch_size,
+                            max_epochs=int(epochs), phase2_mode="epoch", phase2_epoch=int(epochs) // 2)
+    return train_evaluated(config, str(root), str(workdir), progress=progress)
 
 

@@ -1,23 +1,19 @@
 """The jitted train step on batches shaped as docs/INTERFACES.md (tiny networks, one compile)."""
 
-import pathlib
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from raumvo_jax.train.config import load_config
+from raumvo_jax import configs
+from raumvo_jax.configs import ConfigError
 from raumvo_jax.train.state import create_train_state, learning_rate, set_learning_rate
 from raumvo_jax.train.step import make_train_step, phase_weights
 
-CONFIGS = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "configs"
-
-
 def random_batch(config, batch_size=2, seed=0):
     """A batch dict of docs/INTERFACES.md with a smooth random scene (float32)."""
-    width, height = config["data"]["image_size"]
-    n = config["data"]["max_matches"]
+    width, height = config.data.image_size
+    n = config.data.max_matches
     rs = np.random.RandomState(seed)
     base = rs.rand(batch_size, 1, height // 4, width // 4, 3).astype(np.float32)
     base = np.repeat(np.repeat(base, 4, axis=2), 4, axis=3)
@@ -34,8 +30,12 @@ def random_batch(config, batch_size=2, seed=0):
 
 @pytest.fixture(scope="module")
 def setup():
-    config = load_config(CONFIGS / "smoke.py")
-    return config, make_train_step(config, 1), random_batch(config)
+    config = configs.load("smoke")
+    return config, make_train_step(config.model, config.loss, config.f2f, 1), random_batch(config)
+
+
+def _fresh_state(config):
+    return create_train_state(jax.random.key(0), config.model, config.optim, config.data.image_size)
 
 
 def _leaves(tree):
@@ -43,17 +43,17 @@ def _leaves(tree):
 
 
 def test_phase_weights_follow_the_paper():
-    config = load_config(CONFIGS / "paper.py")
-    assert phase_weights(config["loss"], 1) == {"photometric": 1.0, "smoothness": 1e-3}
-    assert phase_weights(config["loss"], 2) == {"photometric": 1.0, "smoothness": 1e-3, "consistency": 0.5,
+    config = configs.load("paper")
+    assert phase_weights(config.loss, 1) == {"photometric": 1.0, "smoothness": 1e-3}
+    assert phase_weights(config.loss, 2) == {"photometric": 1.0, "smoothness": 1e-3, "consistency": 0.5,
                                                 "rotation": 1.0}
     with pytest.raises(ValueError, match="phase"):
-        phase_weights(config["loss"], 3)
+        phase_weights(config.loss, 3)
 
 
 def test_steps_update_parameters_and_lower_the_loss(setup):
     config, step, batch = setup
-    state = create_train_state(jax.random.key(0), config)
+    state = _fresh_state(config)
     before = _leaves(state.params)
     stats_before = _leaves(state.batch_stats)
     rng_before = np.asarray(state.rng)
@@ -64,7 +64,7 @@ def test_steps_update_parameters_and_lower_the_loss(setup):
         if i == 0:
             # Adam's first update is lr * g / (|g| + eps): no parameter moves by more than lr
             # (plus the float32 rounding of the parameter itself).
-            lr = config["optim"]["learning_rate"]
+            lr = config.optim.learning_rate
             delta = np.concatenate([np.abs(a - b).ravel() for a, b in zip(_leaves(state.params), before)])
             spacing = np.concatenate([np.spacing(np.abs(b)).ravel() for b in before])
             assert np.all(delta <= lr * (1 + 1e-6) + 2 * spacing)
@@ -75,12 +75,12 @@ def test_steps_update_parameters_and_lower_the_loss(setup):
     assert not np.array_equal(np.asarray(state.rng), rng_before)
     assert any(not np.allclose(a, b) for a, b in zip(_leaves(state.batch_stats), stats_before))
     assert set(metrics) >= {"loss", "photometric", "smoothness", "grad_norm", "skipped", "learning_rate"}
-    assert float(metrics["learning_rate"]) == pytest.approx(config["optim"]["learning_rate"])
+    assert float(metrics["learning_rate"]) == pytest.approx(config.optim.learning_rate)
 
 
 def test_non_finite_batch_is_skipped_and_counted(setup):
     config, step, batch = setup
-    state = create_train_state(jax.random.key(0), config)
+    state = _fresh_state(config)
     state, _ = step(state, batch)
     params, stats, opt = _leaves(state.params), _leaves(state.batch_stats), _leaves(state.opt_state)
     bad = dict(batch)
@@ -97,16 +97,16 @@ def test_non_finite_batch_is_skipped_and_counted(setup):
 
 def test_learning_rate_is_state(setup):
     config, step, batch = setup
-    state = create_train_state(jax.random.key(0), config)
+    state = _fresh_state(config)
     halved = set_learning_rate(state, 0.5 * learning_rate(state))
-    assert learning_rate(halved) == pytest.approx(0.5 * config["optim"]["learning_rate"])
+    assert learning_rate(halved) == pytest.approx(0.5 * config.optim.learning_rate)
     _, metrics = step(halved, batch)
-    assert float(metrics["learning_rate"]) == pytest.approx(0.5 * config["optim"]["learning_rate"])
+    assert float(metrics["learning_rate"]) == pytest.approx(0.5 * config.optim.learning_rate)
 
 
 def test_bad_batch_names_the_key(setup):
     config, step, batch = setup
-    state = create_train_state(jax.random.key(0), config)
+    state = _fresh_state(config)
     with pytest.raises(ValueError, match="keypoints_a"):
         step(state, {k: v for k, v in batch.items() if k != "keypoints_a"})
 
@@ -119,11 +119,10 @@ def test_f2f_rotation_supervises_pure_rotation_pairs():
     from raumvo_jax.losses import rotation_loss
     from raumvo_jax.train.step import _f2f_rotation
 
-    config = load_config(CONFIGS / "paper.py")
     # From the identity, this turning pair converges in 21 LM steps (one more than the paper
     # config's 20; a solve that hits max_steps is not rotation_valid): give the solve room,
     # the test is about the mask, not the step budget.
-    config["f2f"]["max_steps"] = 50
+    config = configs.load("paper", ["f2f.max_steps=50"])
     rng = np.random.default_rng(11)
     n = 64
     turning = make_two_view_scenes(1, n, rng=rng, noise_px=0.3, motion="rotation", max_angle_deg=8.0)  # 1.03 deg
@@ -135,7 +134,7 @@ def test_f2f_rotation_supervises_pure_rotation_pairs():
              "match_weights": np.ones((1, 2, n), np.float32)}
     omega_gt = np.stack([so3.log(s.R_a_b[0]) for s in scenes])[None]  # (1, 2, 3)
     omega_net = np.zeros((1, 2, 3), np.float32)  # the pose network says "no rotation"
-    log_rotation, supervised = jax.jit(lambda b, w: _f2f_rotation(b, w, config["f2f"]))(
+    log_rotation, supervised = jax.jit(lambda b, w: _f2f_rotation(b, w, config.f2f))(
         {k: jnp.asarray(v) for k, v in batch.items()}, jnp.asarray(omega_net))
     np.testing.assert_array_equal(np.asarray(supervised), [[True, True]])
     np.testing.assert_allclose(np.asarray(log_rotation), omega_gt, atol=2e-3)
@@ -148,8 +147,9 @@ def test_f2f_rotation_supervises_pure_rotation_pairs():
 
 
 def test_unknown_f2f_robust_mode_is_refused_before_work():
-    from raumvo_jax.train.config import apply_overrides
-
-    config = apply_overrides(load_config(CONFIGS / "smoke.py"), ["f2f.robust='ransac'"])
-    with pytest.raises(ValueError, match="f2f.robust.*'ransac'"):
-        make_train_step(config, 2)
+    with pytest.raises(ConfigError, match="f2f.robust.*'ransac'"):
+        configs.load("smoke", ["f2f.robust='ransac'"])
+    config = configs.load("smoke")
+    config.f2f.robust = "ransac"  # edited in a script after loading: the loop validates again
+    with pytest.raises(ConfigError, match="f2f.robust.*'ransac'"):
+        configs.validate(config)

@@ -1,16 +1,4 @@
-"""Seconds-long runs for tests: 64x32 images, batch 2, a few steps per epoch."""
+"""The packaged ``smoke`` config (raumvo_jax/configs/smoke.py), kept here for the commands the notes name
+(``raumvo train --config experiments/configs/smoke.py``); ``--config smoke`` is the same."""
 
-import paper  # sibling file; raumvo_jax.train.config.load_config puts this folder on sys.path
-
-
-def get_config() -> dict:
-    config = paper.get_config()
-    config["name"] = "smoke"
-    config["data"].update(image_size=[64, 32], train_sequences=None, test_sequences=None, max_matches=32)
-    config["train"].update(batch_size=2, samples_per_epoch=4, max_epochs=2, phase2_mode="epoch", phase2_epoch=1,
-                           log_every=1)
-    config["optim"].update(plateau_patience=1)
-    config["f2f"].update(max_steps=5, min_matches=4)
-    config["model"].update(encoder_blocks=[1, 1, 1, 1], width_divisor=8)
-    config["eval"].update(max_frames=6, batch_size=4)
-    return config
+from raumvo_jax.configs.smoke import get_config  # noqa: F401

@@ -19,19 +19,19 @@ number of finished epochs), ``phase``, ``loader`` (sampler state),
 
 from __future__ import annotations
 
-import json
 import os
 import pathlib
 
 import jax
 import orbax.checkpoint as ocp
 
-from raumvo_jax._atomic import atomic_write_json
+from raumvo_jax._atomic import atomic_write_text
+from raumvo_jax.configs import read_json, to_json
 from raumvo_jax.train.distributed import host_value
 from raumvo_jax.train.state import TrainState
 
 __all__ = ["CHECKPOINT_KINDS", "state_to_tree", "tree_to_state", "save_checkpoint", "restore_checkpoint",
-           "latest_step", "write_json_atomic", "read_run_config"]
+           "latest_step", "write_run_config", "read_run_config"]
 
 CHECKPOINT_KINDS = ("latest", "simple_mono_vo", "raumvo")
 
@@ -86,14 +86,14 @@ def restore_checkpoint(run_dir, kind: str, template: TrainState):
     return tree_to_state(restored["state"], template), dict(restored["meta"])
 
 
-def write_json_atomic(path, obj) -> None:
-    atomic_write_json(path, obj)
+def write_run_config(run_dir, config) -> None:
+    """Save a run's config as ``RUN/config.json`` (canonical JSON, written atomically)."""
+    atomic_write_text(pathlib.Path(run_dir) / "config.json", to_json(config) + "\n")
 
 
-def read_run_config(run_dir) -> dict:
-    """The resolved config saved in ``RUN/config.json``."""
+def read_run_config(run_dir):
+    """The validated config (a locked ConfigDict) saved in ``RUN/config.json``."""
     path = pathlib.Path(run_dir) / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{os.fspath(run_dir)}: no config.json (not a raumvo training run folder)")
-    with open(path) as f:
-        return json.load(f)
+    return read_json(path)

@@ -1,14 +1,19 @@
-"""The two-phase training loop: ``train(config, data_root, workdir) -> summary dict``.
+"""The two-phase training loop: ``train(config, data_root, workdir, *, evaluate=None) -> summary dict``.
 
-Per epoch (``train.samples_per_epoch`` triplets drawn with replacement):
-the jitted step of the current phase over the loader's batches (data-parallel
-over the local devices), the epoch means of every metric, the learning-rate
-plateau rule (halve after ``optim.plateau_patience`` epochs without a lower
-mean loss), the phase switch (``train.phase2_mode``: at ``phase2_epoch``, or
-on a plateau of the photometric loss), odometry of the pose network on the
-training sequences (``eval``), and checkpoints (``latest`` always; the best
-t_err of each phase as ``simple_mono_vo`` / ``raumvo``; phase-2 odometry uses
-F2F rotations, as RAUM-VO at inference, when matches and F2F are available).
+Per epoch (``train.samples_per_epoch`` triplets drawn with replacement), in named steps:
+
+- :func:`train_epoch`: the jitted step of the current phase over the loader's batches
+  (data-parallel over the devices); the epoch means of every metric over the steps whose
+  loss and gradients were finite (a skipped step is counted, not averaged; more than
+  ``train.max_skipped_fraction`` of them in an epoch stops the run with a TrainingError);
+- :func:`adjust_learning_rate`: halve after ``optim.plateau_patience`` epochs without a
+  lower mean loss (:func:`plateau_update`);
+- :func:`evaluate_epoch`: the caller's ``evaluate(model, phase) -> dict`` (odometry on the
+  training sequences; ``raumvo_jax._epoch_eval`` builds it), every ``eval.every`` epochs;
+- :func:`save_best`: checkpoints ``latest`` always, the best of each phase as
+  ``simple_mono_vo`` / ``raumvo``;
+- :func:`switch_phase`: ``train.phase2_mode`` "epoch" (at ``phase2_epoch``) or "plateau"
+  (of the photometric loss, after ``phase2_min_epochs``).
 
 Resume: ``RUN/checkpoints/latest`` holds the state, the loader position, the
 plateau and phase-switch states and the partial sums of the running epoch,
@@ -23,44 +28,49 @@ import math
 import os
 import pathlib
 import time
+from typing import Callable
 
 import jax
-import numpy as np
 
+from raumvo_jax import configs
 from raumvo_jax._atomic import atomic_write_text
-from raumvo_jax.train.checkpoint import (latest_step, restore_checkpoint, save_checkpoint, write_json_atomic)
 from raumvo_jax.train import distributed
-from raumvo_jax.train.config import config_to_json, flatten
+from raumvo_jax.train.checkpoint import latest_step, restore_checkpoint, save_checkpoint, write_run_config
 from raumvo_jax.train.state import create_train_state, learning_rate, set_learning_rate
 from raumvo_jax.train.step import make_mesh, make_train_step, replicate, shard_batch
 
-__all__ = ["train", "TrainingError", "open_training_data", "evaluate_odometry", "plot_run"]
+__all__ = ["train", "TrainingError", "open_training_data", "train_epoch", "plateau_update", "adjust_learning_rate",
+           "evaluate_epoch", "save_best", "switch_phase", "plot_run"]
 
 
 class TrainingError(ValueError):
-    """Bad input found before training starts (one line)."""
+    """Bad input found before training starts, or a run that cannot go on (one line)."""
 
 
 # ----------------------------------------------------------------------------- data
-def open_training_data(config: dict, data_root, *, need_matches: bool):
-    """``(train sequences, match caches or None, eval sequences)`` of a data root, checked up front."""
+def open_training_data(data_config, eval_config, data_root, *, need_matches: bool):
+    """``(train sequences, match caches or None, eval sequences)`` of a data root, checked up front.
+
+    data_config / eval_config: the config's ``data`` and ``eval`` sections. The caches (one
+    per training sequence, in order) come from ``data.matches`` (default ``ROOT/matches``);
+    ``need_matches`` makes a missing one an error, else a missing one drops them all.
+    """
     from raumvo_jax.data import DataError, open_kitti_sequence, split_names
 
     root = os.fspath(data_root)
     if not os.path.isdir(root):
         raise TrainingError(f"data root not found: {root}")
-    data_cfg = config["data"]
     try:
-        names = data_cfg["train_sequences"] or split_names(root, "train")
+        names = data_config.train_sequences or split_names(root, "train")
     except DataError as exc:
         raise TrainingError(f"{root}: no training sequences ({exc})") from None
-    stride = int(data_cfg.get("stride", 1))
+    stride = data_config.stride
     try:
         sequences = [open_kitti_sequence(root, n, stride=stride) for n in names]
     except (DataError, FileNotFoundError) as exc:
         raise TrainingError(str(exc)) from None
     caches = None
-    folder = data_cfg.get("matches") or os.path.join(root, "matches")
+    folder = data_config.matches or os.path.join(root, "matches")
     if need_matches or os.path.isdir(folder):
         from raumvo_jax.features.cache import load_match_cache
 
@@ -74,7 +84,7 @@ def open_training_data(config: dict, data_root, *, need_matches: bool):
                 caches = None
                 break
             caches.append(load_match_cache(path))
-    eval_names = config["eval"].get("sequences") or names
+    eval_names = eval_config.sequences or names
     eval_sequences = [s for s in sequences if s.name in eval_names]
     try:
         eval_sequences += [open_kitti_sequence(root, n, stride=stride) for n in eval_names
@@ -84,85 +94,17 @@ def open_training_data(config: dict, data_root, *, need_matches: bool):
     return sequences, caches, eval_sequences
 
 
-# ----------------------------------------------------------------------------- evaluation
-class _EvalFrames:
-    """Resized uint8 frames of the evaluation sequences, read once."""
-
-    def __init__(self, sequences, image_size, max_frames):
-        from raumvo_jax.data import resize_image
-
-        self.sequences = sequences
-        self.frames = {}
-        for seq in sequences:
-            n = seq.num_frames if max_frames is None else min(seq.num_frames, int(max_frames))
-            self.frames[seq.name] = np.stack([resize_image(seq.image(i), image_size) for i in range(n)])
-
-
-def evaluate_odometry(model, eval_frames: _EvalFrames, config: dict, caches=None, use_f2f: bool = False) -> dict:
-    """Odometry of each evaluation sequence with the run's settings; KITTI metrics (7-DoF) against ground truth.
-
-    One path with ``raumvo odometry``: :func:`raumvo_jax.odometry.run_odometry` in mode
-    ``pose_net`` (the pose network chained), or, with ``use_f2f`` for a sequence that has a match
-    cache in ``caches`` (``{sequence name: MatchCache}``), mode ``raumvo`` (F2F's rotation where it
-    is valid), with ``OdometrySettings.from_training_config(config)``.
-    Returns ``{"sequences": {name: metrics}, "t_err": mean, "r_err": mean, "ate": mean,
-    "f2f_success": fraction of pairs whose rotation is F2F's (None without F2F)}``; with
-    ``use_f2f`` also ``"network"``: the same for the pose network's own rotations, from the same
-    network pass.
-    """
-    from raumvo_jax import odometry
-    from raumvo_jax.eval import average_metrics, evaluate_sequence
-    from raumvo_jax.geometry import camera, se3
-
-    size = tuple(int(v) for v in model.image_size)
-    per_sequence, network, from_f2f = {}, {}, []
-
-    def scores(seq, T_w_cam, n):
-        metrics = evaluate_sequence(seq.poses, T_w_cam, align="7dof", frames=np.arange(n))
-        return {k: (None if v is None else float(v)) for k, v in metrics.items()
-                if isinstance(v, (int, float, np.floating, np.integer)) or v is None}
-
-    for seq in eval_frames.sequences:
-        if seq.poses is None:
-            continue
-        frames = eval_frames.frames[seq.name]
-        n = len(frames)
-        cache = caches.get(seq.name) if (use_f2f and caches is not None) else None
-        settings = odometry.OdometrySettings.from_training_config(config, mode="pose_net" if cache is None else "raumvo")
-        K = np.asarray(camera.resize_intrinsics(np.asarray(seq.K, np.float64), tuple(seq.image_size), size))
-        frame_ids = np.asarray(seq.frame_ids)
-        result = odometry.run_odometry(
-            seq.name, n, lambda i, frames=frames: frames[i].astype(np.float32) / np.float32(255.0),
-            model.predict_pose, settings, K=K,
-            pair_matches=None if cache is None else (lambda p, cache=cache, ids=frame_ids: cache.pair(int(ids[p]))),
-            match_size=None if cache is None else tuple(int(v) for v in cache.image_size))
-        per_sequence[seq.name] = scores(seq, result.T_w_cam, n)
-        if use_f2f:
-            network[seq.name] = scores(seq, odometry.chain(se3.from_pose_vector(result.pose_vectors)), n)
-            from_f2f.append(result.diagnostics.rotation_source == "f2f")
-
-    def summary(by_sequence):  # the paper's plain means (None where a sequence has none)
-        means = average_metrics(by_sequence, list(by_sequence)) or dict.fromkeys(("t_err", "r_err", "ate"))
-        return {**means, "sequences": by_sequence}
-
-    out = {**summary(per_sequence), "f2f_success": float(np.mean(np.concatenate(from_f2f))) if from_f2f else None}
-    if use_f2f:
-        out["network"] = {**summary(network), "f2f_success": None}
-    return out
-
-
 # ----------------------------------------------------------------------------- run folder
-def _prepare_workdir(workdir: pathlib.Path, config: dict, overwrite: bool) -> bool:
+def _prepare_workdir(workdir: pathlib.Path, config, overwrite: bool) -> bool:
     """Create or check the run folder; True when a checkpoint to resume from exists."""
-    workdir.mkdir(parents=True, exist_ok=True)
     path = workdir / "config.json"
-    text = config_to_json(config)
+    text = configs.to_json(config)
     if path.is_file():
         with open(path) as f:
             saved = json.load(f)
-        if config_to_json(saved) != text:
+        if configs.to_json(saved) != text:
             if not overwrite:
-                a, b = flatten(saved), flatten(config)
+                a, b = configs.flatten(saved), configs.flatten(config)
                 diff = sorted(k for k in set(a) | set(b) if a.get(k, "<absent>") != b.get(k, "<absent>"))
                 raise TrainingError(f"{workdir}: holds a run with another config (differs in {', '.join(diff[:5])}"
                                     f"{' ...' if len(diff) > 5 else ''}); use another --workdir or --overwrite")
@@ -176,7 +118,8 @@ def _prepare_workdir(workdir: pathlib.Path, config: dict, overwrite: bool) -> bo
                     target.unlink()
     elif (workdir / "checkpoints").exists() and not overwrite:
         raise TrainingError(f"{workdir}: holds checkpoints but no config.json; use another --workdir or --overwrite")
-    write_json_atomic(path, config)
+    workdir.mkdir(parents=True, exist_ok=True)
+    write_run_config(workdir, config)
     return latest_step(workdir, "latest") is not None
 
 
@@ -193,26 +136,189 @@ def _scalars(metrics) -> dict:
     return {k: float(v) for k, v in distributed.host_value(metrics).items()}
 
 
-# ----------------------------------------------------------------------------- the loop
-def train(config: dict, data_root, workdir, *, overwrite: bool = False, stop_after_steps: int | None = None,
-          progress: bool = True, devices=None) -> dict:
-    """Train (or resume) a run; returns a summary dict (epochs, steps, best t_err, skipped updates).
+def _fresh_meta() -> dict:
+    """The loop's checkpointed bookkeeping at the start of a run (JSON; see checkpoint.py)."""
+    return {"epoch": 0, "phase": 1, "plateau": {"best": None, "bad_epochs": 0},
+            "phase_switch": {"best": None, "bad_epochs": 0, "switched_at": None},
+            "best": {"simple_mono_vo": None, "raumvo": None}, "epoch_sums": {}, "epoch_steps": 0,
+            "epoch_skipped": 0}
 
-    ``stop_after_steps`` ends this call after that many steps of this call (after saving
-    ``latest``), as a run killed right after a checkpoint: for resume tests.
+
+def _initial_state(config, workdir: pathlib.Path, resume: bool, loader, primary: bool):
+    """``(state, meta)``: :func:`create_train_state` from ``seed``, or the ``latest`` checkpoint on resume."""
+    state = create_train_state(jax.random.key(config.seed), config.model, config.optim, config.data.image_size)
+    meta = _fresh_meta()
+    if resume:
+        state, saved_meta = restore_checkpoint(workdir, "latest", state)
+        meta = {**meta, **saved_meta}  # checkpoints from before "epoch_skipped": none skipped
+        saved = meta["loader"]
+        if jax.process_count() > 1:  # the primary's state: epoch and position are common, the seed is ours
+            saved = {**saved, "sampler": {**saved["sampler"], "seed": loader.sampler.seed}}
+        loader.load_state_dict(saved)
+        if primary:
+            _truncate_log(workdir / "metrics_steps.jsonl", "step", int(state.step))
+            _truncate_log(workdir / "metrics_epochs.jsonl", "epoch", int(meta["epoch"]) - 1)
+        distributed.barrier("raumvo_truncate_logs")
+    return state, meta
+
+
+# ----------------------------------------------------------------------------- the epoch's steps
+def train_epoch(state, step_fn, loader, mesh, meta: dict, steps_log, *, log_every: int, progress: bool = False,
+                max_steps: int | None = None):
+    """The rest of the running epoch: ``(state, meta, steps done here, finished)``.
+
+    Continues from ``meta["epoch_steps"]`` (the loader holds the same position), adding
+    each finite step's metrics to ``meta["epoch_sums"]`` and counting skipped (non-finite)
+    steps in ``meta["epoch_skipped"]``; logs every ``log_every``-th step and every skipped
+    one to ``steps_log``. ``max_steps`` ends the call after that many steps (``finished``
+    is then False unless the epoch ended too).
+    """
+    from tqdm import tqdm
+
+    epoch, phase = meta["epoch"], meta["phase"]
+    meta = {**meta, "epoch_sums": dict(meta["epoch_sums"])}
+    sums = meta["epoch_sums"]
+    done = 0
+    bar = tqdm(total=len(loader), initial=meta["epoch_steps"], desc=f"epoch {epoch} phase {phase}",
+               disable=not progress, dynamic_ncols=True)
+    try:
+        t_last = time.perf_counter()
+        for batch in loader.epoch():
+            state, metrics = step_fn(state, shard_batch(batch, mesh))
+            scalars = _scalars(metrics)
+            now = time.perf_counter()
+            scalars["step_s"] = now - t_last
+            t_last = now
+            meta["epoch_steps"] += 1
+            step = int(distributed.host_value(state.step))
+            if scalars["skipped"]:
+                meta["epoch_skipped"] += 1
+                print(f"step {step}: non-finite loss or gradient, update skipped "
+                      f"({int(distributed.host_value(state.num_skipped))} so far)", flush=True)
+            else:
+                for k, v in scalars.items():
+                    sums[k] = sums.get(k, 0.0) + v
+            if step % log_every == 0 or scalars["skipped"]:
+                steps_log.write(json.dumps({"step": step, "epoch": epoch, "phase": phase, **scalars}) + "\n")
+                steps_log.flush()
+            bar.set_postfix(loss=f"{scalars['loss']:.4f}", s_step=f"{scalars['step_s']:.2f}")
+            bar.update(1)
+            done += 1
+            if max_steps is not None and done >= max_steps:
+                break
+    finally:
+        bar.close()
+    return state, meta, done, meta["epoch_steps"] >= len(loader)
+
+
+def _epoch_means(meta: dict, epoch: int, max_skipped_fraction: float) -> dict:
+    """Mean of each metric over the epoch's finite steps; TrainingError when too many were skipped."""
+    steps, skipped = meta["epoch_steps"], meta["epoch_skipped"]
+    if steps and skipped / steps > max_skipped_fraction:
+        raise TrainingError(f"epoch {epoch}: {skipped} of {steps} steps had a non-finite loss or gradient "
+                            f"(more than train.max_skipped_fraction = {max_skipped_fraction}); the run stops "
+                            f"(try a lower optim.learning_rate)")
+    finite = max(steps - skipped, 1)
+    return {k: v / finite for k, v in meta["epoch_sums"].items()}
+
+
+# ----------------------------------------------------------------------------- per-epoch rules
+def plateau_update(plateau: dict, value: float) -> dict:
+    """``{"best", "bad_epochs"}`` after an epoch whose mean is ``value``: a lower mean resets the count.
+
+    The paper's rule, judged once per epoch on the epoch's mean (the learning rate halves and
+    phase 2 starts after ``patience`` such epochs: :func:`adjust_learning_rate`, :func:`switch_phase`).
+    """
+    if plateau["best"] is None or value < plateau["best"]:
+        return {**plateau, "best": value, "bad_epochs": 0}
+    return {**plateau, "bad_epochs": plateau["bad_epochs"] + 1}
+
+
+def adjust_learning_rate(state, meta: dict, mean_loss: float, optim_config, mesh):
+    """``(state, meta, halved)``: the learning rate times ``optim.plateau_factor`` after
+    ``optim.plateau_patience`` epochs without a lower mean loss."""
+    plateau = plateau_update(meta["plateau"], mean_loss)
+    halved = plateau["bad_epochs"] >= optim_config.plateau_patience
+    if halved:
+        state = set_learning_rate(state, learning_rate(state) * optim_config.plateau_factor)
+        state = replicate(state, mesh)  # the new learning rate onto every device
+        plateau = {**plateau, "bad_epochs": 0}
+    return state, {**meta, "plateau": plateau}, halved
+
+
+def evaluate_epoch(config, state, phase: int, evaluate: Callable | None):
+    """``(evaluation dict or {}, score or None)`` of the epoch's networks.
+
+    With ``evaluate`` (on the primary process; the score is broadcast): its dict and the
+    score t_err (ATE where t_err is undefined, as on sequences shorter than 100 m). Without
+    it: no evaluation and no score (:func:`save_best` then uses the mean training loss).
+    """
+    if evaluate is None:
+        return {}, None
+    evaluation, score = {}, None
+    if distributed.is_primary():  # the other processes take the primary's verdict (one evaluation)
+        from raumvo_jax.train.model import model_from_state
+
+        host = distributed.host_value(state)
+        evaluation = evaluate(model_from_state(config, host.params, host.batch_stats), phase)
+        score = evaluation["t_err"] if evaluation["t_err"] is not None else evaluation["ate"]
+    return evaluation, distributed.broadcast_from_primary(score)
+
+
+def save_best(workdir, state, meta: dict, loader, phase: int, score, evaluation: dict) -> bool:
+    """Save the phase's best checkpoint (``simple_mono_vo`` / ``raumvo``) when ``score`` (lower is better) beats it."""
+    kind = "simple_mono_vo" if phase == 1 else "raumvo"
+    best = meta["best"][kind]
+    if score is None or not math.isfinite(score) or (best is not None and score >= best):
+        return False
+    meta["best"][kind] = score
+    save_checkpoint(workdir, kind, state, {**meta, "epoch": meta["epoch"] + 1, "metrics": evaluation,
+                                           "loader": loader.state_dict()})
+    return True
+
+
+def switch_phase(meta: dict, mean_photometric: float, train_config) -> tuple[dict, bool]:
+    """``(meta, switched)`` after a phase-1 epoch: phase 2 at ``train.phase2_epoch`` ("epoch" mode)
+    or after ``phase2_patience`` epochs without a lower photometric loss, not before
+    ``phase2_min_epochs`` ("plateau" mode). The learning-rate plateau restarts (the loss gains terms)."""
+    epoch = meta["epoch"]
+    if train_config.phase2_mode == "epoch":
+        go = epoch + 1 >= train_config.phase2_epoch
+    else:
+        meta = {**meta, "phase_switch": plateau_update(meta["phase_switch"], mean_photometric)}
+        go = (meta["phase_switch"]["bad_epochs"] >= train_config.phase2_patience
+              and epoch + 1 >= train_config.phase2_min_epochs)
+    if go:
+        meta = {**meta, "phase": 2, "phase_switch": {**meta["phase_switch"], "switched_at": epoch + 1},
+                "plateau": {"best": None, "bad_epochs": 0}}
+    return meta, go
+
+
+# ----------------------------------------------------------------------------- the driver
+def train(config, data_root, workdir, *, evaluate: Callable | None = None, data=None, overwrite: bool = False,
+          stop_after_steps: int | None = None, progress: bool = True, devices=None) -> dict:
+    """Train (or resume) a run; returns a summary dict (epochs, steps, best scores, skipped updates).
+
+    config: a config of :mod:`raumvo_jax.configs` (validated again here, so a config built or
+    edited in a script is checked before anything is written). evaluate: ``evaluate(model,
+    phase) -> dict`` with ``t_err``, ``r_err``, ``ate``, ``f2f_success``, ``sequences`` (and
+    ``network`` in phase 2), called every ``eval.every`` epochs; each phase's best checkpoint
+    is then the one of the lowest t_err (ATE where t_err is None). Without it there is no
+    per-epoch evaluation and each phase's best checkpoint is its epoch of the lowest mean
+    training loss. data: :func:`open_training_data`'s result, when the caller opened it
+    already. ``stop_after_steps`` ends this call after that many steps of this call (after
+    saving ``latest``), as a run killed right after a checkpoint: for resume tests.
     """
     from raumvo_jax.data import TripletLoader
-    from raumvo_jax.train.model import model_from_state
 
+    config = configs.validate(config, "config")
     workdir = pathlib.Path(workdir)
-    train_cfg, optim_cfg = config["train"], config["optim"]
-    need_matches = float(config["loss"]["rotation"]) != 0.0
-    sequences, caches, eval_sequences = open_training_data(config, data_root, need_matches=need_matches)
-    if train_cfg["phase2_mode"] not in ("epoch", "plateau"):
-        raise TrainingError(f"config train.phase2_mode must be 'epoch' or 'plateau', got {train_cfg['phase2_mode']!r}")
+    if data is None:
+        data = open_training_data(config.data, config.eval, data_root, need_matches=config.loss.rotation != 0.0)
+    sequences, caches, _ = data
     mesh = make_mesh(devices)
-    if int(train_cfg["batch_size"]) % mesh.devices.size:
-        raise TrainingError(f"config train.batch_size {train_cfg['batch_size']} does not divide over "
+    if config.train.batch_size % mesh.devices.size:
+        raise TrainingError(f"config train.batch_size {config.train.batch_size} does not divide over "
                             f"{mesh.devices.size} devices")
     primary = distributed.is_primary()
     if primary:  # one writer of config.json and the logs; the other processes wait for it
@@ -222,129 +328,50 @@ def train(config: dict, data_root, workdir, *, overwrite: bool = False, stop_aft
         resume = latest_step(workdir, "latest") is not None
     progress = progress and primary
 
-    loader = TripletLoader(sequences, batch_size=distributed.process_batch_size(int(train_cfg["batch_size"])),
-                           image_size=tuple(config["data"]["image_size"]),
-                           samples_per_epoch=distributed.process_batch_size(int(train_cfg["samples_per_epoch"])),
-                           seed=distributed.process_seed(int(config["seed"])),
-                           augment=bool(config["data"]["augment"]), flip=bool(config["data"]["flip"]),
-                           matches=caches, max_matches=int(config["data"]["max_matches"]),
-                           confidence_threshold=float(config["data"]["match_threshold"]),
-                           num_workers=int(train_cfg.get("num_workers", 2)))
-    state = create_train_state(jax.random.key(int(config["seed"])), config)
-    meta = {"epoch": 0, "phase": 1, "plateau": {"best": None, "bad_epochs": 0},
-            "phase_switch": {"best": None, "bad_epochs": 0, "switched_at": None},
-            "best": {"simple_mono_vo": None, "raumvo": None}, "epoch_sums": {}, "epoch_steps": 0}
-    if resume:
-        state, meta = restore_checkpoint(workdir, "latest", state)
-        saved = meta["loader"]
-        if jax.process_count() > 1:  # the primary's state: epoch and position are common, the seed is ours
-            saved = {**saved, "sampler": {**saved["sampler"], "seed": loader.sampler.seed}}
-        loader.load_state_dict(saved)
-        if primary:
-            _truncate_log(workdir / "metrics_steps.jsonl", "step", int(state.step))
-            _truncate_log(workdir / "metrics_epochs.jsonl", "epoch", int(meta["epoch"]) - 1)
-        distributed.barrier("raumvo_truncate_logs")
-    state = replicate(state, mesh)
-    steps = {}
-    eval_frames = _EvalFrames(eval_sequences, tuple(config["data"]["image_size"]), config["eval"]["max_frames"])
-    steps_log = open(workdir / "metrics_steps.jsonl" if primary else os.devnull, "a")
-    epochs_log = open(workdir / "metrics_epochs.jsonl" if primary else os.devnull, "a")
-    done_here = 0
-    stopped = False
-    bar = None
+    loader = TripletLoader(sequences, batch_size=distributed.process_batch_size(config.train.batch_size),
+                           image_size=tuple(config.data.image_size),
+                           samples_per_epoch=distributed.process_batch_size(config.train.samples_per_epoch),
+                           seed=distributed.process_seed(config.seed), augment=config.data.augment,
+                           flip=config.data.flip, matches=caches, max_matches=config.data.max_matches,
+                           confidence_threshold=config.data.match_threshold, num_workers=config.train.num_workers)
+    steps_log = epochs_log = None
     try:
-        from tqdm import tqdm
-
-        while meta["epoch"] < int(train_cfg["max_epochs"]) and not stopped:
-            epoch, phase = int(meta["epoch"]), int(meta["phase"])
-            if phase not in steps:
-                steps[phase] = make_train_step(config, phase)
-            step_fn = steps[phase]
-            bar = tqdm(total=len(loader), initial=int(meta["epoch_steps"]), desc=f"epoch {epoch} phase {phase}",
-                       disable=not progress, dynamic_ncols=True)
-            sums = dict(meta["epoch_sums"])
-            t_last = time.perf_counter()
-            for batch in loader.epoch():
-                state, metrics = step_fn(state, shard_batch(batch, mesh))
-                scalars = _scalars(metrics)
-                now = time.perf_counter()
-                scalars["step_s"] = now - t_last
-                t_last = now
-                for k, v in scalars.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                meta["epoch_steps"] = int(meta["epoch_steps"]) + 1
-                step = int(distributed.host_value(state.step))
-                if scalars["skipped"]:
-                    print(f"step {step}: non-finite loss or gradient, update skipped "
-                          f"({int(distributed.host_value(state.num_skipped))} so far)", flush=True)
-                if step % int(train_cfg["log_every"]) == 0 or scalars["skipped"]:
-                    steps_log.write(json.dumps({"step": step, "epoch": epoch, "phase": phase, **scalars}) + "\n")
-                    steps_log.flush()
-                bar.set_postfix(loss=f"{scalars['loss']:.4f}", s_step=f"{scalars['step_s']:.2f}")
-                bar.update(1)
-                done_here += 1
-                if stop_after_steps is not None and done_here >= stop_after_steps:
-                    stopped = True
-                    break
-            bar.close()
-            meta["epoch_sums"] = sums
-            if stopped and int(meta["epoch_steps"]) < len(loader):
-                meta["loader"] = loader.state_dict()
-                save_checkpoint(workdir, "latest", state, meta)
+        state, meta = _initial_state(config, workdir, resume, loader, primary)
+        state = replicate(state, mesh)
+        steps_log = open(workdir / "metrics_steps.jsonl" if primary else os.devnull, "a")
+        epochs_log = open(workdir / "metrics_epochs.jsonl" if primary else os.devnull, "a")
+        step_fns, budget = {}, stop_after_steps
+        while meta["epoch"] < config.train.max_epochs:
+            epoch, phase = meta["epoch"], meta["phase"]
+            if phase not in step_fns:
+                step_fns[phase] = make_train_step(config.model, config.loss, config.f2f, phase)
+            state, meta, done, finished = train_epoch(state, step_fns[phase], loader, mesh, meta, steps_log,
+                                                      log_every=config.train.log_every, progress=progress,
+                                                      max_steps=budget)
+            if not finished:  # stopped mid-epoch (stop_after_steps)
+                save_checkpoint(workdir, "latest", state, {**meta, "loader": loader.state_dict()})
                 break
-            # ---- end of epoch
-            n = max(int(meta["epoch_steps"]), 1)
-            means = {k: v / n for k, v in sums.items()}
+            means = _epoch_means(meta, epoch, config.train.max_skipped_fraction)
             record = {"epoch": epoch, "phase": phase, "step": int(distributed.host_value(state.step)),
-                      "learning_rate": learning_rate(state), **{f"train_{k}": v for k, v in means.items()}}
-            # learning-rate plateau on the epoch's mean total loss
-            plateau = meta["plateau"]
-            if plateau["best"] is None or means["loss"] < plateau["best"]:
-                plateau.update(best=means["loss"], bad_epochs=0)
-            else:
-                plateau["bad_epochs"] += 1
-                if plateau["bad_epochs"] >= int(optim_cfg["plateau_patience"]):
-                    state = set_learning_rate(state, learning_rate(state) * float(optim_cfg["plateau_factor"]))
-                    state = replicate(state, mesh)  # the new learning rate onto every device
-                    plateau["bad_epochs"] = 0
-                    record["learning_rate_halved"] = True
-            # odometry on the training sequences
-            if (epoch + 1) % int(config["eval"]["every"]) == 0 or epoch + 1 == int(train_cfg["max_epochs"]):
-                evaluation, t_err = {}, None
-                if primary:  # the other processes take the primary's verdict (one evaluation)
-                    host = distributed.host_value(state)
-                    model = model_from_state(config, host.params, host.batch_stats)
-                    use_f2f = phase == 2 and caches is not None
-                    by_name = None if caches is None else {s.name: c for s, c in zip(sequences, caches)}
-                    evaluation = evaluate_odometry(model, eval_frames, config, by_name, use_f2f=use_f2f)
-                    if use_f2f:
-                        record["eval_network"] = evaluation.pop("network")
+                      "learning_rate": learning_rate(state), **{f"train_{k}": v for k, v in means.items()},
+                      "skipped_steps": meta["epoch_skipped"]}
+            state, meta, halved = adjust_learning_rate(state, meta, means["loss"], config.optim, mesh)
+            if halved:
+                record["learning_rate_halved"] = True
+            if evaluate is None:
+                if save_best(workdir, state, meta, loader, phase, means["loss"], {}):
+                    record["best"] = "simple_mono_vo" if phase == 1 else "raumvo"
+            elif (epoch + 1) % config.eval.every == 0 or epoch + 1 == config.train.max_epochs:
+                evaluation, score = evaluate_epoch(config, state, phase, evaluate)
+                if "network" in evaluation:
+                    record["eval_network"] = evaluation.pop("network")
+                if evaluation:
                     record["eval"] = evaluation
-                    t_err = evaluation["t_err"] if evaluation["t_err"] is not None else evaluation["ate"]
-                t_err = distributed.broadcast_from_primary(t_err)
-                kind = "simple_mono_vo" if phase == 1 else "raumvo"
-                best = meta["best"][kind]
-                if t_err is not None and math.isfinite(t_err) and (best is None or t_err < best):
-                    meta["best"][kind] = t_err
-                    record["best"] = kind
-                    save_checkpoint(workdir, kind, state, {**meta, "epoch": epoch + 1, "metrics": evaluation,
-                                                           "loader": loader.state_dict()})
-            # phase switch
-            switch = meta["phase_switch"]
+                if save_best(workdir, state, meta, loader, phase, score, evaluation):
+                    record["best"] = "simple_mono_vo" if phase == 1 else "raumvo"
             if phase == 1:
-                if train_cfg["phase2_mode"] == "epoch":
-                    go = epoch + 1 >= int(train_cfg["phase2_epoch"])
-                else:
-                    if switch["best"] is None or means["photometric"] < switch["best"]:
-                        switch.update(best=means["photometric"], bad_epochs=0)
-                    else:
-                        switch["bad_epochs"] += 1
-                    go = (switch["bad_epochs"] >= int(train_cfg["phase2_patience"])
-                          and epoch + 1 >= int(train_cfg["phase2_min_epochs"]))
-                if go:
-                    meta["phase"] = 2
-                    switch["switched_at"] = epoch + 1
-                    meta["plateau"] = {"best": None, "bad_epochs": 0}  # the loss gains terms
+                meta, switched = switch_phase(meta, means["photometric"], config.train)
+                if switched:
                     record["phase_switch"] = True
             epochs_log.write(json.dumps(record) + "\n")
             epochs_log.flush()
@@ -352,17 +379,21 @@ def train(config: dict, data_root, workdir, *, overwrite: bool = False, stop_aft
                 ev = record.get("eval", {})
                 print(f"epoch {epoch} phase {phase}: loss {means['loss']:.4f} photometric {means['photometric']:.4f} "
                       f"t_err {ev.get('t_err')} r_err {ev.get('r_err')} lr {record['learning_rate']:.2e}", flush=True)
-            meta.update(epoch=epoch + 1, epoch_sums={}, epoch_steps=0)
+            meta = {**meta, "epoch": epoch + 1, "epoch_sums": {}, "epoch_steps": 0, "epoch_skipped": 0}
+            save_checkpoint(workdir, "latest", state, {**meta, "loader": loader.state_dict()})
             meta["loader"] = loader.state_dict()
-            save_checkpoint(workdir, "latest", state, meta)
+            if budget is not None:
+                budget -= done
+                if budget <= 0:
+                    break
     finally:
-        if bar is not None:
-            bar.close()
-        steps_log.close()
-        epochs_log.close()
+        for log in (steps_log, epochs_log):
+            if log is not None:
+                log.close()
         loader.close()
-    return {"epoch": int(meta["epoch"]), "step": int(distributed.host_value(state.step)), "phase": int(meta["phase"]),
-            "best": meta["best"], "num_skipped": int(distributed.host_value(state.num_skipped)), "workdir": os.fspath(workdir)}
+    return {"epoch": meta["epoch"], "step": int(distributed.host_value(state.step)), "phase": meta["phase"],
+            "best": meta["best"], "num_skipped": int(distributed.host_value(state.num_skipped)),
+            "workdir": os.fspath(workdir)}
 
 
 # ----------------------------------------------------------------------------- plots

@@ -11,7 +11,6 @@ phase-2 checkpoint; at inference F2F replaces its rotations),
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import pathlib
 from typing import Any
@@ -20,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from raumvo_jax.configs import to_json
 from raumvo_jax.nets import disparity_to_depth
 from raumvo_jax.train.checkpoint import CHECKPOINT_KINDS, latest_step, read_run_config, restore_checkpoint
 from raumvo_jax.train.state import abstract_train_state, make_models
@@ -29,9 +29,13 @@ __all__ = ["Model", "load_model", "model_from_state"]
 
 @dataclasses.dataclass(frozen=True)
 class Model:
-    """Networks and variables of one checkpoint (see the module docstring)."""
+    """Networks and variables of one checkpoint (see the module docstring).
 
-    config: dict
+    ``config`` is the run's whole config (a locked ConfigDict): the record of how the
+    networks were trained, which callers read to match their settings to the run's.
+    """
+
+    config: Any
     image_size: tuple
     variables: dict          # {"depth": {"params", "batch_stats"}, "pose": {...}}
     which: str = "latest"
@@ -61,18 +65,17 @@ class Model:
 _FN_CACHE: dict = {}
 
 
-def _predict_functions(config: dict):
-    key = json.dumps([config["model"], config["data"]["image_size"]], sort_keys=True)
+def _predict_functions(model_config):
+    key = to_json(model_config)
     if key not in _FN_CACHE:
-        _FN_CACHE[key] = _make_predict_functions(config)
+        _FN_CACHE[key] = _make_predict_functions(model_config)
     return _FN_CACHE[key]
 
 
-def _make_predict_functions(config: dict):
+def _make_predict_functions(model_config):
     # a run trained with conv_backend="onednn" loads where oneDNN is not installed
-    depth_net, pose_net = make_models(config["model"], xla_convolutions=True)
-    min_depth = float(config["model"]["min_depth"])
-    max_depth = float(config["model"]["max_depth"])
+    depth_net, pose_net = make_models(model_config, xla_convolutions=True)
+    min_depth, max_depth = model_config.min_depth, model_config.max_depth
 
     @jax.jit
     def pose_fn(variables, a, b):
@@ -85,11 +88,15 @@ def _make_predict_functions(config: dict):
     return pose_fn, depth_fn
 
 
-def model_from_state(config: dict, params: dict, batch_stats: dict, which: str = "latest", meta=None) -> Model:
-    """A :class:`Model` from a config and the two networks' variables (jitted functions shared per config)."""
-    pose_fn, depth_fn = _predict_functions(config)
+def model_from_state(config, params: dict, batch_stats: dict, which: str = "latest", meta=None) -> Model:
+    """A :class:`Model` of a run's config and the two networks' variables.
+
+    The networks follow ``config.model``, the input size ``config.data.image_size`` (W, H);
+    the jitted functions are shared by every model of the same ``model`` section.
+    """
+    pose_fn, depth_fn = _predict_functions(config.model)
     variables = {k: {"params": params[k], "batch_stats": batch_stats[k]} for k in ("depth", "pose")}
-    return Model(config=config, image_size=tuple(int(v) for v in config["data"]["image_size"]), variables=variables,
+    return Model(config=config, image_size=tuple(config.data.image_size), variables=variables,
                  which=which, meta=dict(meta or {}), _pose_fn=pose_fn, _depth_fn=depth_fn)
 
 
@@ -104,6 +111,6 @@ def load_model(checkpoint_dir, which: str = "raumvo") -> Model:
     if latest_step(run_dir, which) is None:
         have = [k for k in CHECKPOINT_KINDS if latest_step(run_dir, k) is not None]
         raise FileNotFoundError(f"{os.fspath(run_dir)}: no '{which}' checkpoint (has: {', '.join(have) or 'none'})")
-    template = abstract_train_state(config)
+    template = abstract_train_state(config.model, config.optim, config.data.image_size)
     state, meta = restore_checkpoint(run_dir, which, template)
     return model_from_state(config, state.params, state.batch_stats, which=which, meta=meta)

@@ -80,27 +80,29 @@ def make_models(model_config: dict, *, xla_convolutions: bool = False):
 _OPTIMIZERS: dict = {}
 
 
-def make_optimizer(optim_config: dict) -> optax.GradientTransformation:
+def make_optimizer(optim_config) -> optax.GradientTransformation:
     """Adam with the learning rate as an injected (checkpointed, settable) hyperparameter.
 
-    One object per setting: ``tx`` is a static field of :class:`TrainState`, so a new object
+    optim_config: the config's ``optim`` section (``learning_rate``, ``b1``, ``b2``). One
+    object per setting: ``tx`` is a static field of :class:`TrainState`, so a new object
     would make ``jit`` compile the step again for every new state.
     """
-    key = (float(optim_config["learning_rate"]), float(optim_config["b1"]), float(optim_config["b2"]))
+    key = (optim_config.learning_rate, optim_config.b1, optim_config.b2)
     if key not in _OPTIMIZERS:
         _OPTIMIZERS[key] = optax.inject_hyperparams(optax.adam)(learning_rate=key[0], b1=key[1], b2=key[2])
     return _OPTIMIZERS[key]
 
 
-def create_train_state(rng, config: dict) -> TrainState:
-    """Fresh parameters of both networks at the config's image size, Adam state, step 0.
+def create_train_state(rng, model_config, optim_config, image_size) -> TrainState:
+    """Fresh parameters of both networks at ``image_size``, Adam state, step 0.
 
-    rng: a PRNG key; config: the full config dict (``data.image_size``,
-    ``model``, ``optim``). ``model.pretrained`` (a torchvision resnet18 .pth)
-    replaces both encoders' initial weights (:mod:`raumvo_jax.nets.convert`).
+    rng: a PRNG key; model_config / optim_config: the config's ``model`` and ``optim``
+    sections; image_size: (W, H) pixels of the network input (``data.image_size``).
+    ``model.pretrained`` (a torchvision resnet18 .pth) replaces both encoders' initial
+    weights (:mod:`raumvo_jax.nets.convert`).
     """
-    width, height = config["data"]["image_size"]
-    depth_net, pose_net = make_models(config["model"])
+    width, height = image_size
+    depth_net, pose_net = make_models(model_config)
     if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
         rng = jax.random.key_data(rng)
     rng = jnp.asarray(rng, jnp.uint32)
@@ -109,7 +111,7 @@ def create_train_state(rng, config: dict) -> TrainState:
     depth_vars = host_init(jax.eval_shape(lambda x: depth_net.init(key, x, train=False), dummy), rng, 1)
     pose_vars = host_init(jax.eval_shape(lambda x: pose_net.init(key, x, x, train=False), dummy), rng, 2)
     params = {"depth": depth_vars["params"], "pose": pose_vars["params"]}
-    if config["model"].get("pose_zero_init", False):
+    if model_config.pose_zero_init:
         # The last pose layer starts at zero: the first motions are the identity, so the
         # photometric loss gives the depth no gradient until the pose network has moved
         # (a random initial motion otherwise pushes every depth far away, towards the
@@ -118,7 +120,7 @@ def create_train_state(rng, config: dict) -> TrainState:
         decoder["pose_2"] = {k: jnp.zeros_like(v) for k, v in decoder["pose_2"].items()}
         params["pose"] = {**params["pose"], "decoder": decoder}
     batch_stats = {"depth": depth_vars["batch_stats"], "pose": pose_vars["batch_stats"]}
-    pretrained = config["model"].get("pretrained")
+    pretrained = model_config.pretrained
     if pretrained:
         from raumvo_jax.nets.convert import load_torchvision_resnet18, encoder_variables
 
@@ -127,7 +129,7 @@ def create_train_state(rng, config: dict) -> TrainState:
             enc_params, enc_stats = encoder_variables(weights, num_input_channels=channels)
             params[name] = {**params[name], "encoder": enc_params}
             batch_stats[name] = {**batch_stats[name], "encoder": enc_stats}
-    tx = make_optimizer(config["optim"])
+    tx = make_optimizer(optim_config)
     return TrainState(
         step=jnp.zeros((), jnp.int32),
         params=params,
@@ -139,19 +141,19 @@ def create_train_state(rng, config: dict) -> TrainState:
     )
 
 
-def abstract_train_state(config: dict) -> TrainState:
-    """The :class:`TrainState` of a config as ``jax.ShapeDtypeStruct`` leaves (no values, no compile).
+def abstract_train_state(model_config, optim_config, image_size) -> TrainState:
+    """The :class:`TrainState` of :func:`create_train_state` as ``jax.ShapeDtypeStruct`` leaves (no values).
 
     The restore target of a checkpoint (:func:`raumvo_jax.train.checkpoint.restore_checkpoint`).
     """
-    width, height = config["data"]["image_size"]
-    depth_net, pose_net = make_models(config["model"], xla_convolutions=True)  # shapes only
+    width, height = image_size
+    depth_net, pose_net = make_models(model_config, xla_convolutions=True)  # shapes only
     dummy = jax.ShapeDtypeStruct((1, height, width, 3), jnp.float32)
     key = jax.random.key(0)
     depth_vars = jax.eval_shape(lambda x: depth_net.init(key, x, train=False), dummy)
     pose_vars = jax.eval_shape(lambda x: pose_net.init(key, x, x, train=False), dummy)
     params = {"depth": depth_vars["params"], "pose": pose_vars["params"]}
-    tx = make_optimizer(config["optim"])
+    tx = make_optimizer(optim_config)
     scalar = jax.ShapeDtypeStruct((), jnp.int32)
     return TrainState(step=scalar, params=params,
                       batch_stats={"depth": depth_vars["batch_stats"], "pose": pose_vars["batch_stats"]},

@@ -1,6 +1,7 @@
 """The jitted training step: ``train_step(state, batch) -> (state, metrics)``.
 
-:func:`make_train_step(config, phase)` builds the step for phase 1
+:func:`make_train_step(model_config, loss_config, f2f_config, phase)` (the config's ``model``,
+``loss`` and ``f2f`` sections, validated by :func:`raumvo_jax.configs.load`) builds the step for phase 1
 (Simple-Mono-VO: photometric + smoothness) or phase 2 (RAUM-VO: also depth
 consistency and the F2F rotation loss). The batch is the dict of
 docs/INTERFACES.md ("Training batches"). One step:
@@ -24,47 +25,48 @@ processes (hosts) see :mod:`raumvo_jax.train.distributed`.
 
 from __future__ import annotations
 
-import json
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from raumvo_jax.configs import to_json
 from raumvo_jax.geometry import so3
 from raumvo_jax.losses import total_loss, triplet_losses
 from raumvo_jax.nets import disparity_to_depth
 from raumvo_jax.train.state import TrainState, make_models
 
-__all__ = ["make_train_step", "phase_weights", "make_mesh", "shard_batch", "replicate", "BATCH_KEYS",
-           "F2F_ADJOINTS"]
+__all__ = ["make_train_step", "make_loss_fn", "phase_weights", "make_mesh", "shard_batch", "replicate",
+           "BATCH_KEYS"]
 
 BATCH_KEYS = ("images", "images_aug", "K", "keypoints_a", "keypoints_b", "match_weights")
-F2F_ADJOINTS = ("stop", "implicit", "unrolled")
 
 
-def phase_weights(loss_config: dict, phase: int) -> dict:
-    """Loss weights of a phase: phase 1 photometric + smoothness, phase 2 all four."""
+def phase_weights(loss_config, phase: int) -> dict:
+    """Loss weights of a phase (``loss`` section): phase 1 photometric + smoothness, phase 2 all four."""
     if phase not in (1, 2):
         raise ValueError(f"phase must be 1 or 2, got {phase!r}")
-    weights = {"photometric": 1.0, "smoothness": float(loss_config["smoothness"])}
+    weights = {"photometric": 1.0, "smoothness": loss_config.smoothness}
     if phase == 2:
-        weights["consistency"] = float(loss_config["consistency"])
-        weights["rotation"] = float(loss_config["rotation"])
+        weights["consistency"] = loss_config.consistency
+        weights["rotation"] = loss_config.rotation
     return weights
 
 
 def _f2f_rotation(batch, omega_network, f2f_config):
-    """F2F on both pairs of every triplet: (log_rotation (B, 2, 3), rotation valid (B, 2) bool)."""
+    """F2F on both pairs of every triplet: (log_rotation (B, 2, 3), rotation valid (B, 2) bool).
+
+    f2f_config: the config's ``f2f`` section (``adjoint``, ``max_steps``, ``min_matches``, ``robust``).
+    """
     from raumvo_jax.f2f import solve_matches
 
     b, pairs, n, _ = batch["keypoints_a"].shape
     result = solve_matches(batch["keypoints_a"].reshape(b * pairs, n, 2), batch["keypoints_b"].reshape(b * pairs, n, 2),
                            batch["match_weights"].reshape(b * pairs, n), jnp.repeat(batch["K"], pairs, axis=0),
-                           so3.exp(omega_network.reshape(b * pairs, 3)), adjoint=f2f_config["adjoint"],
-                           max_steps=int(f2f_config["max_steps"]), min_matches=int(f2f_config["min_matches"]),
-                           robust=f2f_config.get("robust"))
+                           so3.exp(omega_network.reshape(b * pairs, 3)), adjoint=f2f_config.adjoint,
+                           max_steps=f2f_config.max_steps, min_matches=f2f_config.min_matches,
+                           robust=f2f_config.robust)
     # The rotation is supervised wherever F2F's rotation is valid (finite, from >= min_matches
     # valid matches): its strict `success` also needs a well-posed translation, which would drop
     # exactly the pairs (standing still, turning on the spot) where the rotation is best
@@ -84,22 +86,14 @@ def _check_batch(batch):
                          f"{tuple(images.shape)}")
 
 
-def make_loss_fn(config: dict, phase: int):
-    """``loss_fn(params, batch_stats, batch, rng) -> (total, (terms, new_batch_stats))``, differentiable in params."""
-    depth_net, pose_net = make_models(config["model"])
-    loss_config = config["loss"]
-    weights = phase_weights(loss_config, phase)
-    min_depth = float(config["model"]["min_depth"])
-    max_depth = float(config["model"]["max_depth"])
-    f2f_config = config["f2f"]
-    if f2f_config["adjoint"] not in F2F_ADJOINTS:
-        raise ValueError(f"config f2f.adjoint must be one of {F2F_ADJOINTS}, got {f2f_config['adjoint']!r}")
-    from raumvo_jax.f2f import check_robust
+def make_loss_fn(model_config, loss_config, f2f_config, phase: int):
+    """``loss_fn(params, batch_stats, batch, rng) -> (total, (terms, new_batch_stats))``, differentiable in params.
 
-    try:
-        check_robust(f2f_config.get("robust"))
-    except ValueError as exc:
-        raise ValueError(f"config f2f.robust: {exc}") from None
+    The config's ``model``, ``loss`` and ``f2f`` sections (their values checked at load).
+    """
+    depth_net, pose_net = make_models(model_config)
+    weights = phase_weights(loss_config, phase)
+    min_depth, max_depth = model_config.min_depth, model_config.max_depth
     use_consistency = phase == 2 and weights["consistency"] != 0
     use_rotation = phase == 2 and weights["rotation"] != 0
 
@@ -131,8 +125,8 @@ def make_loss_fn(config: dict, phase: int):
             omega_f2f, success = _f2f_rotation(batch, pose_vectors[..., 3:], f2f_config)
         terms = triplet_losses(images, target_disparity, target_depth, pose_vectors, batch["K"],
                                source_depths=source_depths, omega_f2f=omega_f2f, f2f_success=success,
-                               stop_f2f=f2f_config["adjoint"] == "stop", ssim_weight=float(loss_config["ssim_weight"]),
-                               automask=bool(loss_config["automask"]), rng=rng)
+                               stop_f2f=f2f_config.adjoint == "stop", ssim_weight=loss_config.ssim_weight,
+                               automask=loss_config.automask, rng=rng)
         if success is not None:
             terms["f2f_success"] = jnp.mean(success.astype(jnp.float32))
         total = total_loss(terms, weights)
@@ -148,26 +142,25 @@ def make_loss_fn(config: dict, phase: int):
 _STEP_CACHE: dict = {}
 
 
-def make_train_step(config: dict, phase: int, *, jit: bool = True):
+def make_train_step(model_config, loss_config, f2f_config, phase: int, *, jit: bool = True):
     """The step of a phase: ``train_step(state, batch) -> (state, metrics)`` (jitted, state donated).
 
-    metrics: float32 scalars ``loss``, each loss term, ``grad_norm``,
+    model_config, loss_config, f2f_config: the config's ``model``, ``loss`` and ``f2f``
+    sections. metrics: float32 scalars ``loss``, each loss term, ``grad_norm``,
     ``skipped`` (1.0 when the update was skipped), ``learning_rate``.
     Jitted steps are cached by the parts of the config they use: a resumed
     run (or another test) in the same process reuses the compiled step.
     """
-    loss_config = config["loss"]
-    relevant = {"model": config["model"], "weights": phase_weights(loss_config, phase),
-                "ssim_weight": loss_config["ssim_weight"], "automask": loss_config["automask"],
-                "f2f": config["f2f"] if phase == 2 and float(loss_config["rotation"]) != 0 else None}
-    key = (json.dumps(relevant, sort_keys=True), phase, jit)
+    relevant = {"model": model_config, "weights": phase_weights(loss_config, phase),
+                "ssim_weight": loss_config.ssim_weight, "automask": loss_config.automask,
+                "f2f": f2f_config if phase == 2 and loss_config.rotation != 0 else None}
+    key = (to_json(relevant), phase, jit)
     if key not in _STEP_CACHE:
-        _STEP_CACHE[key] = _make_train_step(config, phase, jit)
+        _STEP_CACHE[key] = _make_train_step(make_loss_fn(model_config, loss_config, f2f_config, phase), jit)
     return _STEP_CACHE[key]
 
 
-def _make_train_step(config: dict, phase: int, jit: bool):
-    loss_fn = make_loss_fn(config, phase)
+def _make_train_step(loss_fn, jit: bool):
 
     def train_step(state: TrainState, batch):
         _check_batch(batch)

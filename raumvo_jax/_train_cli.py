@@ -1,4 +1,9 @@
-"""``raumvo train``: train (or resume) a run from a config file."""
+"""``raumvo train``: train (or resume) a run from a config, with the per-epoch odometry.
+
+The command line layer joins training (:mod:`raumvo_jax.train`) and odometry
+(:mod:`raumvo_jax._epoch_eval`); ``--config`` is a packaged config name or a config file,
+``--config.a.b=value`` overrides are parsed by the field's type (:mod:`raumvo_jax.configs`).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,8 @@ import json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, help="config file defining get_config() (experiments/configs/*.py)")
+    parser.add_argument("--config", required=True,
+                        help="a packaged config (paper, cpu_small, smoke) or a .py file defining get_config()")
     parser.add_argument("--data", required=True, help="KITTI-layout data root (matches read from ROOT/matches/)")
     parser.add_argument("--workdir", required=True, help="run folder: config.json, metrics, checkpoints (resumed)")
     parser.add_argument("--overwrite", action="store_true", help="replace a run made with another config")
@@ -32,18 +38,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from raumvo_jax.train.config import apply_overrides, load_config
-    from raumvo_jax.train.loop import plot_run, train
+    from raumvo_jax import configs
+    from raumvo_jax._epoch_eval import train_evaluated
+    from raumvo_jax.train import distributed
+    from raumvo_jax.train.loop import plot_run
 
-    config = apply_overrides(load_config(args.config), args.overrides)
+    config = configs.load(args.config, args.overrides)
     if args.distributed:
-        from raumvo_jax.train import distributed
-
         distributed.initialize()
-    summary = train(config, args.data, args.workdir, overwrite=args.overwrite, progress=not args.no_progress)
-    from raumvo_jax.train.distributed import is_primary
-
-    if is_primary():
+    summary = train_evaluated(config, args.data, args.workdir, overwrite=args.overwrite,
+                              progress=not args.no_progress)
+    if distributed.is_primary():
         summary["plots"] = plot_run(args.workdir)
         print(json.dumps(summary))
     return 0
