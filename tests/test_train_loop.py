@@ -15,14 +15,15 @@ import jax
 import numpy as np
 import pytest
 
+from raumvo_jax import configs
+from raumvo_jax._epoch_eval import train_evaluated
+from raumvo_jax.configs import apply_overrides
 from raumvo_jax.train import load_model
 from raumvo_jax.train.checkpoint import restore_checkpoint
-from raumvo_jax.train.config import apply_overrides, load_config
 from raumvo_jax.train.loop import TrainingError, train
 from raumvo_jax.train.state import create_train_state
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-CONFIGS = REPO / "experiments" / "configs"
 
 # phase 2 from epoch 1 with the depth consistency; the rotation loss needs F2F (tested elsewhere)
 OVERRIDES = ["train.max_epochs=2", "train.samples_per_epoch=6", "train.phase2_epoch=1", "loss.rotation=0.0",
@@ -40,28 +41,29 @@ def world(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def config():
-    return apply_overrides(load_config(CONFIGS / "smoke.py"), OVERRIDES)
+    return configs.load("smoke", OVERRIDES)
 
 
 @pytest.fixture(scope="module")
 def full_run(world, config, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("full")
-    summary = train(config, world, workdir, progress=False)
+    summary = train_evaluated(config, world, workdir, progress=False)
     return workdir, summary
 
 
 def _state(workdir, config, kind="latest"):
-    template = create_train_state(jax.random.key(0), config)
+    template = create_train_state(jax.random.key(0), config.model, config.optim, config.data.image_size)
     return restore_checkpoint(workdir, kind, template)
 
 
 def test_a_run_writes_config_metrics_and_checkpoints(full_run, config):
     workdir, summary = full_run
     assert summary["epoch"] == 2 and summary["step"] == 6 and summary["phase"] == 2 and summary["num_skipped"] == 0
-    assert json.loads((workdir / "config.json").read_text()) == config
+    assert json.loads((workdir / "config.json").read_text()) == config.to_dict()
     epochs = [json.loads(x) for x in (workdir / "metrics_epochs.jsonl").read_text().splitlines()]
     assert [e["epoch"] for e in epochs] == [0, 1] and [e["phase"] for e in epochs] == [1, 2]
     assert epochs[0].get("phase_switch") and "train_consistency" in epochs[1]
+    assert [e["skipped_steps"] for e in epochs] == [0, 0]
     assert epochs[0]["eval"]["ate"] is not None
     steps = [json.loads(x) for x in (workdir / "metrics_steps.jsonl").read_text().splitlines()]
     assert [s["step"] for s in steps] == list(range(1, 7))
@@ -72,9 +74,9 @@ def test_a_run_writes_config_metrics_and_checkpoints(full_run, config):
 def test_resumed_run_ends_with_the_same_state(full_run, world, config, tmp_path):
     workdir, _ = full_run
     # stopped mid-epoch 0, then at the start of epoch 1 (after the phase switch), then to the end
-    assert train(config, world, tmp_path, progress=False, stop_after_steps=2)["step"] == 2
-    assert train(config, world, tmp_path, progress=False, stop_after_steps=1)["step"] == 3
-    summary = train(config, world, tmp_path, progress=False)
+    assert train_evaluated(config, world, tmp_path, progress=False, stop_after_steps=2)["step"] == 2
+    assert train_evaluated(config, world, tmp_path, progress=False, stop_after_steps=1)["step"] == 3
+    summary = train_evaluated(config, world, tmp_path, progress=False)
     assert summary["step"] == 6 and summary["epoch"] == 2
     full, full_meta = _state(workdir, config)
     resumed, resumed_meta = _state(tmp_path, config)
@@ -101,7 +103,7 @@ def test_load_model_predicts_with_the_checkpoint(full_run, config):
     pose = np.asarray(model.predict_pose(a, b))
     from raumvo_jax.train.state import make_models
 
-    depth_net, pose_net = make_models(config["model"])
+    depth_net, pose_net = make_models(config.model)
     expected = pose_net.apply({"params": state.params["pose"], "batch_stats": state.batch_stats["pose"]}, a, b,
                               train=False)
     np.testing.assert_allclose(pose, np.asarray(expected), rtol=1e-5, atol=1e-7)
@@ -135,12 +137,110 @@ def test_bad_inputs_are_refused_before_training(full_run, world, config, tmp_pat
 
 def test_cli_refuses_unknown_config_keys(world, tmp_path):
     result = subprocess.run([sys.executable, "-m", "raumvo_jax.cli", "train", "--config",
-                             os.fspath(CONFIGS / "smoke.py"), "--data", os.fspath(world), "--workdir",
-                             os.fspath(tmp_path), "--config.train.batchsize=4"],
+                             os.fspath(REPO / "experiments" / "configs" / "smoke.py"), "--data", os.fspath(world),
+                             "--workdir", os.fspath(tmp_path), "--config.train.batchsize=4"],
                             capture_output=True, text=True, cwd=REPO, timeout=120)
     assert result.returncode == 2
-    assert "unknown config key 'train.batchsize'; did you mean train.batch_size" in result.stderr
+    assert "train.batchsize: unknown key (did you mean batch_size?)" in result.stderr
     assert not (tmp_path / "config.json").exists()
+
+
+def test_a_refused_config_leaves_nothing_in_the_run_folder(world, config, tmp_path):
+    """A config edited in a script is validated by train() before anything is written; the
+    corrected run then starts in the same folder (it is not refused as "another config")."""
+    bad = configs.load("smoke", OVERRIDES)
+    bad.train.phase2_mode = "later"
+    workdir = tmp_path / "run"
+    with pytest.raises(configs.ConfigError, match="train.phase2_mode: must be one of"):
+        train(bad, world, workdir, progress=False)
+    assert not workdir.exists()
+    short = apply_overrides(config, ["train.max_epochs=1"])
+    summary = train(short, world, workdir, progress=False)  # no evaluate: no odometry, best by training loss
+    assert summary["epoch"] == 1
+    (record,) = [json.loads(x) for x in (workdir / "metrics_epochs.jsonl").read_text().splitlines()]
+    assert "eval" not in record and record["best"] == "simple_mono_vo"
+    assert summary["best"] == {"simple_mono_vo": record["train_loss"], "raumvo": None}
+    assert (workdir / "checkpoints" / "simple_mono_vo").is_dir()
+
+
+class _Steps:
+    """A stand-in train step whose losses are given (NaN: a skipped step), and a loader of as many batches."""
+
+    def __init__(self, losses):
+        self.losses = list(losses)
+
+    def __len__(self):
+        return len(self.losses)
+
+    def epoch(self):
+        for _ in self.losses:
+            yield {"x": np.zeros((1, 1), np.float32)}
+
+    def __call__(self, state, batch):
+        loss = self.losses[int(state["step"])]
+        skipped = float(not np.isfinite(loss))
+        state = {"step": state["step"] + 1, "num_skipped": state["num_skipped"] + int(skipped)}
+        return state, {"loss": np.float32(loss), "photometric": np.float32(loss / 2), "skipped": np.float32(skipped)}
+
+
+class _Counter(dict):
+    @property
+    def step(self):
+        return self["step"]
+
+    @property
+    def num_skipped(self):
+        return self["num_skipped"]
+
+
+def test_skipped_steps_are_counted_and_left_out_of_the_epoch_means(tmp_path):
+    """Issue 17: a non-finite step's NaN never enters an epoch mean (it froze the plateau rule and the
+    phase switch); too large a share of them stops the run with one line."""
+    from raumvo_jax.train.loop import _epoch_means, _fresh_meta, train_epoch
+    from raumvo_jax.train.step import make_mesh
+
+    steps = _Steps([1.0, float("nan"), 3.0, 4.0])
+
+    def step_fn(state, batch):
+        out, metrics = steps(state, batch)
+        return _Counter(out), metrics
+
+    log = tmp_path / "steps.jsonl"
+    with open(log, "w") as f:
+        _, meta, done, finished = train_epoch(_Counter(step=0, num_skipped=0), step_fn, steps, make_mesh(), _fresh_meta(),
+                                              f, log_every=100)
+    assert (done, finished, meta["epoch_steps"], meta["epoch_skipped"]) == (4, True, 4, 1)
+    means = _epoch_means(meta, 0, 0.25)
+    assert means["loss"] == pytest.approx((1.0 + 3.0 + 4.0) / 3) and means["photometric"] == pytest.approx(4.0 / 3)
+    assert means["skipped"] == 0.0
+    assert [json.loads(x)["step"] for x in log.read_text().splitlines()] == [2]  # the skipped step is logged
+    with pytest.raises(TrainingError, match=r"epoch 3: 1 of 4 steps had a non-finite.*train.max_skipped_fraction"):
+        _epoch_means(meta, 3, 0.2)
+
+
+def test_plateau_rule_and_phase_switch():
+    from raumvo_jax.train.loop import _fresh_meta, plateau_update, switch_phase
+
+    state = {"best": None, "bad_epochs": 0}
+    for value, bad in ((3.0, 0), (2.0, 0), (2.0, 1), (2.5, 2), (1.0, 0)):
+        state = plateau_update(state, value)
+        assert state["bad_epochs"] == bad
+    assert state["best"] == 1.0
+    plateau = configs.load("smoke", ["train.phase2_mode=plateau", "train.phase2_patience=2",
+                                     "train.phase2_min_epochs=3"]).train
+    meta, switched = _fresh_meta(), False
+    photometric = [1.0, 0.9, 0.95, 0.95, 0.95]
+    for epoch, value in enumerate(photometric):
+        meta = {**meta, "epoch": epoch, "plateau": {"best": 0.1, "bad_epochs": 3}}
+        meta, switched = switch_phase(meta, value, plateau)
+        if switched:
+            break
+    # two epochs without a lower photometric loss after epoch 1, and at least 3 epochs done: after epoch 3
+    assert switched and meta["phase"] == 2 and meta["phase_switch"]["switched_at"] == 4
+    assert meta["plateau"] == {"best": None, "bad_epochs": 0}  # the learning-rate rule restarts in phase 2
+    at_epoch = configs.load("smoke", ["train.phase2_epoch=2"]).train
+    assert not switch_phase({**_fresh_meta(), "epoch": 0}, 1.0, at_epoch)[1]
+    assert switch_phase({**_fresh_meta(), "epoch": 1}, 1.0, at_epoch)[1]
 
 
 _TWO_DEVICES = textwrap.dedent('''
@@ -150,16 +250,16 @@ _TWO_DEVICES = textwrap.dedent('''
     jax.config.update("jax_numpy_rank_promotion", "raise")
     sys.path.insert(0, {tests!r})
     from test_train_step import random_batch
-    from raumvo_jax.train.config import load_config
+    from raumvo_jax import configs
     from raumvo_jax.train.state import create_train_state
     from raumvo_jax.train.step import make_mesh, make_train_step, replicate, shard_batch
     assert jax.local_device_count() == 2, jax.devices()
-    config = load_config({config!r})
+    config = configs.load("smoke")
     mesh = make_mesh()
-    state = replicate(create_train_state(jax.random.key(0), config), mesh)
+    state = replicate(create_train_state(jax.random.key(0), config.model, config.optim, config.data.image_size), mesh)
     batch = shard_batch(random_batch(config, batch_size=2, seed=1), mesh)
     assert len(batch["images"].sharding.device_set) == 2
-    state, metrics = make_train_step(config, 1)(state, batch)
+    state, metrics = make_train_step(config.model, config.loss, config.f2f, 1)(state, batch)
     assert len(state.params["depth"]["decoder"]["dispconv_0"]["conv"]["kernel"].sharding.device_set) == 2
     leaves = jax.tree_util.tree_leaves(jax.device_get((state.params, state.batch_stats)))
     np.savez({out!r}, loss=np.asarray(metrics["loss"]), grad_norm=np.asarray(metrics["grad_norm"]),
@@ -174,13 +274,13 @@ def test_two_devices_give_the_same_step_as_one(tmp_path):
 
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     out = tmp_path / "two.npz"
-    config = load_config(CONFIGS / "smoke.py")
-    script = _TWO_DEVICES.format(tests=os.fspath(REPO / "tests"), config=os.fspath(CONFIGS / "smoke.py"),
-                                 out=os.fspath(out))
+    config = configs.load("smoke")
+    script = _TWO_DEVICES.format(tests=os.fspath(REPO / "tests"), out=os.fspath(out))
     child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                              text=True, cwd=REPO, env=env)
-    state = create_train_state(jax.random.key(0), config)
-    state, metrics = make_train_step(config, 1)(state, random_batch(config, batch_size=2, seed=1))
+    state = create_train_state(jax.random.key(0), config.model, config.optim, config.data.image_size)
+    state, metrics = make_train_step(config.model, config.loss, config.f2f, 1)(state, random_batch(config, batch_size=2,
+                                                                                                 seed=1))
     one = jax.tree_util.tree_leaves(jax.device_get((state.params, state.batch_stats)))
     _, stderr = child.communicate(timeout=900)
     assert child.returncode == 0, stderr[-2000:]
@@ -189,7 +289,7 @@ def test_two_devices_give_the_same_step_as_one(tmp_path):
     np.testing.assert_allclose(float(two["loss"]), float(metrics["loss"]), rtol=1e-6)
     np.testing.assert_allclose(float(two["grad_norm"]), float(metrics["grad_norm"]), rtol=1e-5)
     assert len(one) == len(two.files) - 2
-    lr = config["optim"]["learning_rate"]
+    lr = config.optim.learning_rate
     diffs = np.concatenate([np.abs(two[f"arr_{k}"] - np.asarray(a)).ravel() for k, a in enumerate(one)])
     # Adam's first step is lr * g / (|g| + eps): it normalises every gradient element, so the
     # rounding of a near-zero gradient element (summed in another order over two devices) can
@@ -209,7 +309,7 @@ def test_epoch_evaluation_is_the_odometry_of_the_cli_with_the_runs_settings(full
     from raumvo_jax.data import open_kitti_sequence
     from raumvo_jax.eval import evaluate_sequence
     from raumvo_jax.features import build_match_cache, get_matcher, load_match_cache
-    from raumvo_jax.train.loop import _EvalFrames, evaluate_odometry
+    from raumvo_jax._epoch_eval import make_epoch_evaluator, odometry_settings
 
     workdir, _ = full_run
     model = load_model(workdir, "raumvo")
@@ -217,15 +317,17 @@ def test_epoch_evaluation_is_the_odometry_of_the_cli_with_the_runs_settings(full
     cache = load_match_cache(build_match_cache(world, "00", get_matcher("sift", max_keypoints=300), image_size=(64, 32),
                                                out_dir=tmp_path / "matches", progress=False))
     seq = open_kitti_sequence(world, "00")
-    n = config["eval"]["max_frames"]  # the loop evaluates the first n frames
-    got = evaluate_odometry(model, _EvalFrames([seq], model.image_size, n), config, {"00": cache}, use_f2f=True)
+    n = config.eval.max_frames  # the loop evaluates the first n frames
+    got = make_epoch_evaluator(config, [seq], {"00": cache})(model, 2)
     assert set(got["network"]) == set(got) - {"network"}  # the same scores, for the network alone
     assert {"sequences", "t_err", "r_err", "ate", "f2f_success"} <= set(got)
 
     for mode, expected in (("raumvo", got), ("pose_net", got["network"])):
-        settings = odometry.OdometrySettings.from_training_config(config, mode=mode)
-        assert (settings.f2f_max_steps, settings.min_matches) == (config["f2f"]["max_steps"], config["f2f"]["min_matches"])
-        assert (settings.max_matches, settings.batch_size) == (config["data"]["max_matches"], config["eval"]["batch_size"])
+        settings = odometry_settings(config, mode)
+        assert (settings.f2f_max_steps, settings.min_matches, settings.f2f_robust) == (
+            config.f2f.max_steps, config.f2f.min_matches, config.f2f.robust)
+        assert (settings.max_matches, settings.batch_size, settings.confidence_threshold) == (
+            config.data.max_matches, config.eval.batch_size, config.data.match_threshold)
         result = odometry.run_sequence(seq, model, settings, match_cache=cache, progress=False)
         # pairs are independent (eval-mode networks, per-pair solves): the first n frames' chain is the same
         metrics = evaluate_sequence(seq.poses, result.T_w_cam[:n], align="7dof", frames=np.arange(n))
