@@ -161,6 +161,11 @@ def test_a_refused_config_leaves_nothing_in_the_run_folder(world, config, tmp_pa
     assert "eval" not in record and record["best"] == "simple_mono_vo"
     assert summary["best"] == {"simple_mono_vo": record["train_loss"], "raumvo": None}
     assert (workdir / "checkpoints" / "simple_mono_vo").is_dir()
+    # a run folder from before train.max_skipped_fraction existed resumes (here: nothing left to do)
+    saved = json.loads((workdir / "config.json").read_text())
+    del saved["train"]["max_skipped_fraction"]
+    (workdir / "config.json").write_text(json.dumps(saved))
+    assert train(short, world, workdir, progress=False)["step"] == summary["step"]
 
 
 class _Steps:

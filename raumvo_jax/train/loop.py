@@ -100,8 +100,7 @@ def _prepare_workdir(workdir: pathlib.Path, config, overwrite: bool) -> bool:
     path = workdir / "config.json"
     text = configs.to_json(config)
     if path.is_file():
-        with open(path) as f:
-            saved = json.load(f)
+        saved = configs.read_json(path)  # a run from before a key was added gets its default
         if configs.to_json(saved) != text:
             if not overwrite:
                 a, b = configs.flatten(saved), configs.flatten(config)
