@@ -14,7 +14,10 @@ Each checkpoint is an orbax composite of ``state`` (a pytree: ``step``,
 ``opt_state``, ``rng``, ``num_skipped``) and ``meta`` (JSON: ``epoch`` (the
 number of finished epochs), ``phase``, ``loader`` (sampler state),
 ``plateau`` (learning-rate schedule state), ``phase_switch``, ``best``
-(best t_err per kind), ``metrics`` (the evaluation it was chosen by)).
+(best score per kind: t_err, or the mean training loss when the run has no
+evaluation), ``metrics`` (the evaluation it was chosen by), ``epoch_sums`` /
+``epoch_steps`` / ``epoch_skipped`` (the running epoch's sums over its finite
+steps, its steps, its skipped steps)).
 """
 
 from __future__ import annotations
