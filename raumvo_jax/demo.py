@@ -108,7 +108,8 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], train_minutes: 
     steps = max(4, int(round(train_minutes * 60.0 / DEMO["seconds_per_step"])))
     t0 = _stage(3, f"training a small model: {steps} steps, about {train_minutes:g} minutes here "
                    f"(phase 1, then phase 2 with the F2F rotation loss)")
-    train_small(world, checkpoint, train_names, DEMO["train_config"], overrides=list(DEMO["train_overrides"]) + list(train_overrides),
+    train_small(world, checkpoint, train_names, DEMO["train_config"],
+                overrides=list(DEMO["train_overrides"]) + list(train_overrides),
                 image_size=size, steps=steps, epochs=4, progress=progress)
     timings["train_s"] = time.perf_counter() - t0
 

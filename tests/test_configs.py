@@ -89,7 +89,8 @@ START = "from raumvo_jax.configs import smoke\n\ndef get_config():\n    config =
 @pytest.mark.parametrize("body, message", [
     (START + "    config.train.batch_sise = 4\n    return config\n",
      "train.batch_sise: unknown key (did you mean batch_size?)"),
-    (START + "    config.trian = {'batch_size': 4}\n    return config\n", "trian: unknown section (did you mean train?)"),
+    (START + "    config.trian = {'batch_size': 4}\n    return config\n",
+     "trian: unknown section (did you mean train?)"),
     (START + "    config.train.phase2_mode = 'later'\n    return config\n", "train.phase2_mode: must be one of"),
     (START + "    config.data.matches = 5\n    return config\n", "data.matches: expected str or None, got int 5"),
     (START + "    del config.train['log_every']\n    return config\n", "train.log_every: missing"),

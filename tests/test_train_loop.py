@@ -212,8 +212,8 @@ def test_skipped_steps_are_counted_and_left_out_of_the_epoch_means(tmp_path):
 
     log = tmp_path / "steps.jsonl"
     with open(log, "w") as f:
-        _, meta, done, finished = train_epoch(_Counter(step=0, num_skipped=0), step_fn, steps, make_mesh(), _fresh_meta(),
-                                              f, log_every=100)
+        _, meta, done, finished = train_epoch(_Counter(step=0, num_skipped=0), step_fn, steps, make_mesh(),
+                                              _fresh_meta(), f, log_every=100)
     assert (done, finished, meta["epoch_steps"], meta["epoch_skipped"]) == (4, True, 4, 1)
     means = _epoch_means(meta, 0, 0.25)
     assert means["loss"] == pytest.approx((1.0 + 3.0 + 4.0) / 3) and means["photometric"] == pytest.approx(4.0 / 3)

@@ -278,8 +278,8 @@ def load(name_or_path, overrides: Iterable[str] = ()) -> ConfigDict:
         source = text
         config = _run_config_file(text)
     else:
-        raise ConfigError(f"config {text!r}: neither a packaged config ({', '.join(PACKAGED)}){_suggest(text, PACKAGED)} "
-                          f"nor a path to a .py file")
+        raise ConfigError(f"config {text!r}: neither a packaged config ({', '.join(PACKAGED)})"
+                          f"{_suggest(text, PACKAGED)} nor a path to a .py file")
     return apply_overrides(config, overrides, source)
 
 
