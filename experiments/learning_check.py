@@ -13,6 +13,7 @@ Prints a table and one JSON line.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -20,18 +21,6 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run from a checkout
-
-
-def _run_settings(config: dict, mode: str, f2f_robust: str | None):
-    """``OdometrySettings`` as the run trained: matches as its loader kept them (``data``), F2F as
-    its step solved (``f2f``), pairs per call ``eval.batch_size``; ``f2f_robust`` (None: the run's)."""
-    from raumvo_jax.odometry import OdometrySettings
-
-    data, f2f = config["data"], config["f2f"]
-    return OdometrySettings(mode=mode, batch_size=int(config["eval"]["batch_size"]),
-                            max_matches=int(data["max_matches"]), confidence_threshold=float(data["match_threshold"]),
-                            min_matches=int(f2f["min_matches"]), f2f_max_steps=int(f2f["max_steps"]),
-                            f2f_robust=f2f.get("robust") if f2f_robust is None else f2f_robust)
 
 
 def main(argv=None) -> int:
@@ -46,6 +35,7 @@ def main(argv=None) -> int:
 
     from raumvo_jax import odometry
     from raumvo_jax._atomic import atomic_write_text
+    from raumvo_jax._epoch_eval import odometry_settings
     from raumvo_jax.data import open_kitti_sequence, split_names
     from raumvo_jax.eval import average_metrics, evaluate_sequence
     from raumvo_jax.features.cache import load_match_cache
@@ -86,7 +76,9 @@ def main(argv=None) -> int:
         per_seq, used = {}, []
         for seq in sequences:
             seq_mode = mode if seq.name in caches else "pose_net"
-            settings = _run_settings(model.config, seq_mode, args.f2f_robust)
+            settings = odometry_settings(model.config, seq_mode)
+            if args.f2f_robust is not None:
+                settings = dataclasses.replace(settings, f2f_robust=args.f2f_robust)
             result = odometry.run_sequence(seq, model, settings, match_cache=caches.get(seq.name), progress=False)
             per_seq[seq.name] = scores(seq, result.T_w_cam)
             if mode == "raumvo":
