@@ -115,23 +115,6 @@ def _sources(args) -> list[tuple]:
     return out
 
 
-def _load_model(checkpoint: str, which: str):
-    from raumvo_jax.train import load_model
-
-    try:
-        model = load_model(checkpoint, which)
-    except FileNotFoundError:
-        raise
-    except Exception as exc:  # orbax / flax errors of a foreign or damaged folder are not ValueErrors
-        if os.environ.get("RAUMVO_DEBUG"):
-            raise
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UserError(f"--checkpoint {checkpoint}: not a usable `raumvo train` run ({first})") from None
-    if getattr(model, "predict_depth", None) is None:
-        raise UserError(f"--checkpoint {checkpoint}: has no depth network")
-    return model
-
-
 def _write_sequence(seq, model, folder: str, batch_size: int, progress: bool):
     """Predict every frame of ``seq``; write its .npy and PNG into ``folder``; yield the depth."""
     import cv2
@@ -159,7 +142,9 @@ def run(args) -> int:
     names = [seq.name for seq, _ in sources]
     if len(set(names)) != len(names):
         raise UserError(f"sequences given twice: {' '.join(names)}")
-    model = _load_model(args.checkpoint, args.which)
+    from raumvo_jax.train.model import load_model_for_command
+
+    model = load_model_for_command(args.checkpoint, args.which, depth_for="")
 
     os.makedirs(args.out, exist_ok=True)
     done: list[tuple[str, str]] = []  # (temporary folder, final folder)

@@ -93,18 +93,11 @@ def run(args) -> int:
             elif args.matcher is None:
                 raise UserError(odometry.missing_matches_message(seq.name, args.data) + f" (looked for {path})")
 
-    from raumvo_jax.train import load_model
+    from raumvo_jax.train.model import load_model_for_command
 
     which = args.which or ("simple_mono_vo" if args.mode == "pose_net" else "raumvo")
-    try:
-        model = load_model(args.checkpoint, which)
-    except Exception as exc:  # orbax / flax errors of a foreign or damaged folder are not ValueErrors
-        if os.environ.get("RAUMVO_DEBUG"):
-            raise
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UserError(f"--checkpoint {args.checkpoint}: not a usable `raumvo train` run ({first})") from None
-    if args.mode in odometry.MODES_NEEDING_DEPTH and getattr(model, "predict_depth", None) is None:
-        raise UserError(f"--checkpoint {args.checkpoint}: has no depth network, which --mode {args.mode} needs")
+    needs_depth = args.mode in odometry.MODES_NEEDING_DEPTH
+    model = load_model_for_command(args.checkpoint, which, depth_for=f"--mode {args.mode}" if needs_depth else None)
 
     os.makedirs(args.out, exist_ok=True)
     for seq, _ in sources:

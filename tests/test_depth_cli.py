@@ -27,13 +27,13 @@ config = test_train_loop.config
 
 @pytest.fixture(scope="module")
 def run_dir(config, tmp_path_factory):
-    from raumvo_jax._atomic import atomic_write_json
-    from raumvo_jax.train.checkpoint import save_checkpoint
+    from raumvo_jax.train.checkpoint import save_checkpoint, write_run_config
     from raumvo_jax.train.state import create_train_state
 
     run = tmp_path_factory.mktemp("run")
-    atomic_write_json(run / "config.json", config)
-    save_checkpoint(run, "raumvo", create_train_state(jax.random.key(0), config), {"epoch": 0})
+    write_run_config(run, config)
+    state = create_train_state(jax.random.key(0), config.model, config.optim, config.data.image_size)
+    save_checkpoint(run, "raumvo", state, {"epoch": 0})
     return run
 
 

@@ -49,3 +49,19 @@ def test_images_need_intrinsics(tmp_path, capsys):
     folder = _folder(tmp_path, 3)
     code, err = _run(capsys, "--checkpoint", tmp_path / "nope", "--images", folder, "--out", tmp_path / "out")
     assert code == 2 and "--intrinsics" in err
+
+
+def test_a_checkpoint_folder_that_is_not_a_run_is_one_line(tmp_path, capsys):
+    folder = _folder(tmp_path, 3)
+    missing = tmp_path / "nope"
+    code, err = _run(capsys, "--checkpoint", missing, "--images", folder, "--intrinsics", 50, 50, 32, 16,
+                     "--mode", "pose_net", "--out", tmp_path / "out")
+    assert code == 2 and err.strip() == f"raumvo odometry: error: load_model: checkpoint folder not found: {missing}"
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "config.json").write_text('{"model": ')
+    code, err = _run(capsys, "--checkpoint", damaged, "--images", folder, "--intrinsics", 50, 50, 32, 16,
+                     "--mode", "pose_net", "--out", tmp_path / "out")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert f"--checkpoint {damaged}: not a usable `raumvo train` run ({damaged / 'config.json'}: not JSON" in err
+    assert not (tmp_path / "out").exists()

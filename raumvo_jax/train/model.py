@@ -19,12 +19,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from raumvo_jax._errors import UserError
 from raumvo_jax.configs import to_json
 from raumvo_jax.nets import disparity_to_depth
 from raumvo_jax.train.checkpoint import CHECKPOINT_KINDS, latest_step, read_run_config, restore_checkpoint
 from raumvo_jax.train.state import abstract_train_state, make_models
 
-__all__ = ["Model", "load_model", "model_from_state"]
+__all__ = ["Model", "load_model", "load_model_for_command", "model_from_state"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,3 +115,28 @@ def load_model(checkpoint_dir, which: str = "raumvo") -> Model:
     template = abstract_train_state(config.model, config.optim, config.data.image_size)
     state, meta = restore_checkpoint(run_dir, which, template)
     return model_from_state(config, state.params, state.batch_stats, which=which, meta=meta)
+
+
+def load_model_for_command(checkpoint_dir, which: str, *, depth_for: str | None = None) -> Model:
+    """:func:`load_model` for a command's ``--checkpoint``: a bad folder is one :class:`UserError` line.
+
+    A missing folder or checkpoint kind keeps :func:`load_model`'s ``FileNotFoundError`` (its message
+    names the folder, and the CLI prints it as one line). Anything else a foreign or damaged folder
+    raises (orbax and flax errors are not ``ValueError``s) becomes ``--checkpoint DIR: not a usable
+    `raumvo train` run (FIRST LINE)``; ``RAUMVO_DEBUG=1`` re-raises it instead. ``depth_for``: when
+    not None the model must have a depth network; a non-empty value names the option that needs it
+    in the error line (``"--mode pnp"`` -> ``has no depth network, which --mode pnp needs``).
+    """
+    try:
+        model = load_model(checkpoint_dir, which)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # noqa: BLE001 (any failure of a foreign folder is the user's input)
+        if os.environ.get("RAUMVO_DEBUG"):
+            raise
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(f"--checkpoint {checkpoint_dir}: not a usable `raumvo train` run ({first})") from None
+    if depth_for is not None and getattr(model, "predict_depth", None) is None:
+        needs = f", which {depth_for} needs" if depth_for else ""
+        raise UserError(f"--checkpoint {checkpoint_dir}: has no depth network{needs}")
+    return model
