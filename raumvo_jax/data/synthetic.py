@@ -925,11 +925,10 @@ def poses_text(poses: np.ndarray) -> str:
     return "".join(" ".join(f"{v:.12e}" for v in T[:3].reshape(-1)) + "\n" for T in poses)
 
 
-# Stored (uncompressed deflate) PNG without filtering: 0.7 ms to encode and 0.6 ms to decode a
-# 640x192 frame, against 7 and 4 ms for zlib level 1 Huffman-only + SUB (measured), for 1.8x
-# the bytes (370 KB against 200 KB; the float32 depth file beside it is 490 KB). Decoding is
-# the loader's largest cost, so the dataset is written for reading speed. Any PNG reader
-# (KITTI tools included) reads these files.
+# Stored (uncompressed deflate) PNG without filtering: decoding is the loader's largest cost, so
+# the dataset is written for reading speed (several times faster to encode and decode than a
+# compressed PNG, at about twice the bytes; still smaller than the float32 depth file beside it;
+# figures in docs/notes/issue-14-docs.md). Any PNG reader (KITTI tools included) reads these files.
 _PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 0]
 if hasattr(cv2, "IMWRITE_PNG_FILTER_NONE"):
     _PNG_FAST += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]

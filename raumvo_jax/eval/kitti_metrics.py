@@ -46,19 +46,14 @@ Subtleties found while reproducing kitti-odom-eval to all printed digits
   this module therefore uses the general inverse (``np.linalg.inv`` for the
   re-expression in the first frame, :func:`affine_inverse` - adjugate over
   determinant, vectorised - for the error poses), and the
-  trace formula for angles, exactly as the reference. Measured on
-  kitti-odom-eval's example_0 (7dof): with the closed-form rigid inverse
-  ``se3.inverse`` instead, ATE and t_err move by ~4e-7 relative, r_err by
-  8e-4 and RPE (deg) by 8 % (0.0686 instead of 0.0634 on 09), because RPE
-  angles are ~1e-3 rad and ``1 - cos`` ~5e-7 is of the order of the ground
-  truth's rounding. With the general inverse every printed digit of the
-  tool's own printout is reproduced (to 1e-13 relative) except seq 10's RPE
-  (deg), 0.066264065 against the screenshot's 0.066264047 (2.7e-7); a
-  straight loop transcription of the tool's current code gives our value to
-  1e-12, so the screenshot came from slightly different code or input.
-  26 of seq 10's 1196 pairs have ``cos > 1`` (up to 8.5e-8) and are clipped
-  to a zero angle: the RPE rotation is only meaningful to a few percent on
-  7-digit ground truth.
+  trace formula for angles, exactly as the reference. The RPE rotation is
+  the most sensitive: its angles are ~1e-3 rad, so ``1 - cos`` (~5e-7) is of
+  the order of the ground truth's rounding, and the closed-form rigid inverse
+  ``se3.inverse`` would move RPE (deg) by percents where ATE and t_err move
+  by less than 1e-6 relative. For the same reason some frame pairs have a
+  trace with ``cos > 1``, clipped to a zero angle: on 7-digit ground truth the
+  RPE rotation is only meaningful to a few percent. (What this reproduces of
+  kitti-odom-eval's example_0, digit by digit: docs/notes/issue-14-docs.md.)
 - ``arccos`` of the trace has a floor of ~2e-8 rad for a perfect estimate
   (the trace rounds to ``3 - 4e-16``): a ground truth evaluated against
   itself gives r_err ~1e-6 deg/100 m, not exactly 0.
@@ -149,7 +144,8 @@ def affine_inverse(T) -> np.ndarray:
     the exact inverse of the given matrix whether or not ``A`` is orthonormal
     (the closed-form ``se3.inverse`` assumes ``A^-1 = A^T``; see the module
     docstring for why that matters here). Agrees with ``np.linalg.inv`` to a
-    few ulps on poses and is ~10x faster on stacks of 4x4 matrices.
+    few ulps on poses; closed-form elementwise products avoid a batched LU
+    factorisation per 4x4 matrix.
     """
     T = np.asarray(T, dtype=np.float64)
     a = T[..., :3, :3]

@@ -15,11 +15,11 @@ so that the project-wide threshold 0.9 keeps exactly the matches with
 confidence in (0, 1]. Defaults: ``max_ratio = 0.8`` (Lowe 2004: rejects about
 90 % of false matches, loses under 5 % of correct ones) and
 ``confident_ratio = 0.7`` for SIFT; for ORB's Hamming distances
-``max_ratio = 0.85`` and ``confident_ratio = 0.7``. The confident ratios were
-read off the real KITTI-06 frames in ``../shared/data`` (four pairs): SIFT
-matches with ``r`` in [0.6, 0.7) lie within 1 px (Sampson) of the true
-epipolar geometry in 92 % of cases, against 79 % in [0.7, 0.8); for ORB all
-matches with ``r < 0.7`` together reach 91 %.
+``max_ratio = 0.85`` and ``confident_ratio = 0.7``. The confident ratio is
+where, on real KITTI frames, the share of matches within 1 px (Sampson) of the
+true epipolar geometry drops: above it a match is kept for the solvers, below it
+(and above ``max_ratio``) it is only a candidate (the figures:
+docs/notes/issue-14-docs.md).
 """
 
 from __future__ import annotations

@@ -8,10 +8,12 @@ C1 = 0.01^2, C2 = 0.03^2.
 The SSIM runs channels-first inside (W innermost: with C = 3 innermost the
 shifted-slice box sums vectorise poorly on the CPU) and has a hand-written
 reverse-mode derivative (``jax.custom_vjp``): autodiff of the box means and
-the reflection pad built one pad-and-add per shifted slice in the backward
-pass. Together they cut the loss's forward + backward CPU time at 640x192,
-batch 4 (two sources, auto-mask) about 3x against plain autodiff on NHWC
-(``benchmarks/bench_custom_grads.py`` times the SSIM alone).
+the reflection pad builds one pad-and-add per shifted slice in the backward
+pass, where the hand-written transposes are one zero pad and the same
+separable box mean (:func:`_mean3x3_transpose`) and a fold of the border rows
+and columns (:func:`_reflect_pad_transpose`). Both are for the CPU training
+step's speed (``benchmarks/bench_custom_grads.py`` times the SSIM alone; the
+measured speed-up is in docs/notes/issue-14-docs.md).
 """
 
 from __future__ import annotations

@@ -104,7 +104,8 @@ def _solve_constant(solve, pairs: Pairs) -> dict[str, np.ndarray]:
     """Constant-motion start: each pair starts from the previous pair's F2F rotation.
 
     Sequential by nature (batch 1). Pair 0, and a pair after a failed solve, starts from the
-    identity: the constant-motion model knows no pose network (as ``f2f.solve_f2f_sequence``).
+    identity: the constant-motion model knows no pose network (the same rule as
+    ``f2f.constant_motion_start``'s default fallback).
     The pair's own fallback, if it fails, is still the pose network's rotation.
     """
     K_1 = np.asarray(pairs.K, np.float32)[None]
