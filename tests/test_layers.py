@@ -24,7 +24,8 @@ KNOWN = {
     ("benchmarks/bench_eval.py", "eval_synthetic"),
 }
 # The application layer: scripts use the library below it, not the commands or the demo.
-APPLICATION = ("raumvo_jax.demo", "raumvo_jax.cli", "raumvo_jax._odometry_cli", "raumvo_jax._train_cli")
+APPLICATION = ("raumvo_jax.demo", "raumvo_jax.cli", "raumvo_jax._odometry_cli", "raumvo_jax._train_cli",
+               "raumvo_jax._depth_cli")
 
 
 def _lint(config: pathlib.Path) -> subprocess.CompletedProcess:
