@@ -63,6 +63,8 @@ def test_overrides_are_parsed_by_the_fields_type():
     ("--config.f2f.adjoint=backprop", "f2f.adjoint: must be one of 'stop', 'implicit', 'unrolled'"),
     ("--config.f2f.robust=ransac", "f2f.robust: F2F robust mode must be None or one of"),
     ("--config.train.batch_size=-2", "train.batch_size: must be >= 1, got -2"),
+    ("--config.eval.depth_frames=0", "eval.depth_frames: must be >= 1, got 0"),
+    ("--config.eval.depth_frames=all", "eval.depth_frames: expected int or None, got 'all'"),
     ("--config.data.match_threshold=1.5", "data.match_threshold: must be in [0, 1], got 1.5"),
     ("--config.train.max_skipped_fraction=1", "train.max_skipped_fraction: must be in [0, 1), got 1.0"),
     ("--config.data.image_size=64,32,3", "data.image_size: expected list of 2 int, got 3 entries"),

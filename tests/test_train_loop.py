@@ -65,6 +65,9 @@ def test_a_run_writes_config_metrics_and_checkpoints(full_run, config):
     assert epochs[0].get("phase_switch") and "train_consistency" in epochs[1]
     assert [e["skipped_steps"] for e in epochs] == [0, 0]
     assert epochs[0]["eval"]["ate"] is not None
+    for e in epochs:  # the world has exact depth: each evaluation scores the depth network too
+        assert set(e["eval"]["depth"]) == {"median", "sequence_median", "sequences"}
+        assert e["eval"]["depth"]["median"]["num_images"] == min(config.eval.max_frames, config.eval.depth_frames)
     steps = [json.loads(x) for x in (workdir / "metrics_steps.jsonl").read_text().splitlines()]
     assert [s["step"] for s in steps] == list(range(1, 7))
     for kind in ("latest", "simple_mono_vo", "raumvo"):
@@ -324,8 +327,26 @@ def test_epoch_evaluation_is_the_odometry_of_the_cli_with_the_runs_settings(full
     seq = open_kitti_sequence(world, "00")
     n = config.eval.max_frames  # the loop evaluates the first n frames
     got = make_epoch_evaluator(config, [seq], {"00": cache})(model, 2)
-    assert set(got["network"]) == set(got) - {"network"}  # the same scores, for the network alone
-    assert {"sequences", "t_err", "r_err", "ate", "f2f_success"} <= set(got)
+    # the same scores for the network alone; the depth (one depth network) only once
+    assert set(got["network"]) == set(got) - {"network", "depth"}
+    assert {"sequences", "t_err", "r_err", "ate", "f2f_success", "depth"} <= set(got)
+    # the depth entry: depth_errors of the model's depths on eval.depth_frames frames spread over
+    # the n evaluated ones (the world has exact depth)
+    from raumvo_jax.eval import DEPTH_ERRORS, depth_errors
+    from raumvo_jax.odometry import network_frame
+
+    three = apply_overrides(config, ["eval.depth_frames=3"])
+    depth = make_epoch_evaluator(three, [seq], None)(model, 1)["depth"]
+    picked = [round(x) for x in (0.0, (n - 1) / 2, n - 1.0)]  # evenly spread, ends included (n = 6: 0, 2, 5)
+    pred = np.stack([np.asarray(model.predict_depth(network_frame(seq.image(i), model.image_size)[None]))[0, ..., 0]
+                     for i in picked])
+    gt = np.stack([seq.depth(i) for i in picked])
+    for scaling in ("median", "sequence_median"):
+        expected = depth_errors(gt, pred, scaling=scaling)
+        for key in DEPTH_ERRORS:
+            assert depth[scaling][key] == pytest.approx(expected[key], rel=1e-5, abs=1e-9), (scaling, key)
+            assert depth["sequences"]["00"][scaling][key] == depth[scaling][key]  # one sequence: its own mean
+        assert depth[scaling]["num_images"] == 3
 
     for mode, expected in (("raumvo", got), ("pose_net", got["network"])):
         settings = odometry_settings(config, mode)

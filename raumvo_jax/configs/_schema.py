@@ -127,6 +127,7 @@ SCHEMA: dict[str, Field] = {
     "eval.max_frames": Field(_INT, optional=True, check=_at_least(2)),
     "eval.every": Field(_INT, check=_at_least(1)),
     "eval.batch_size": Field(_INT, check=_at_least(1)),
+    "eval.depth_frames": Field(_INT, optional=True, check=_at_least(1)),
 }
 
 SECTIONS = tuple(dict.fromkeys(k.split(".")[0] for k in SCHEMA if "." in k))

@@ -74,5 +74,7 @@ def get_config() -> ConfigDict:
             "max_frames": None,                # per sequence (None: all)
             "every": 1,                        # epochs between evaluations
             "batch_size": 16,
+            "depth_frames": 16,                # frames spread over each sequence with ground-truth
+                                               # depth, scored per epoch (None: every evaluated frame)
         },
     })
