@@ -255,14 +255,52 @@ def report(name: str, paths, started: float) -> None:
 
 
 def write_scores_table(setup: Setup, stem: str, title: str, scores: dict[str, dict], labels, paper_table: dict,
-                       paper_rows: dict[str, str], metrics=METRICS) -> list[str]:
+                       paper_rows: dict[str, str], metrics=METRICS, notes=()) -> list[str]:
     """The experiment's main table: one block of rows per label of ours (in ``labels``
     order), then the paper's rows of ``paper_table`` named by ``paper_rows`` (beside ours on
-    KITTI, as their own block on the synthetic world: :func:`paper_rows_for`)."""
+    KITTI, as their own block on the synthetic world: :func:`paper_rows_for`); ``notes``
+    (markdown) follow in the ``.md``."""
     columns = columns_for(setup)
     rows = [r for label in labels for r in rows_from_evaluation(label, scores[label], columns, metrics)]
     inline, block = paper_rows_for(setup, paper_table, paper_rows, metrics)
-    return write_table(setup.out, stem, title, columns, rows + inline, block=block)
+    return write_table(setup.out, stem, title, columns, rows + inline, block=block, notes=notes)
+
+
+def depth_by_run(setup: Setup, runs: dict[str, dict]) -> dict[str, dict[str, dict | None]]:
+    """``{label: {sequence: {scaling: scores} or None}}``: the depth errors of each run's
+    checkpoint (``runs[label]["which"]``, each scored once) on every sequence of ``setup``,
+    None for a sequence without ground-truth depth (KITTI here; the synthetic world has its
+    ``depth/`` folders). ``raumvo_jax._epoch_eval.sequence_depth_scores``: all frames,
+    Monodepth2's range, per-image and per-sequence median scaling."""
+    from raumvo_jax import data
+    from raumvo_jax._epoch_eval import sequence_depth_scores
+
+    by_which: dict[str, dict] = {}
+    out = {}
+    for label, spec in runs.items():
+        which = spec.get("which", "raumvo")
+        if which not in by_which:
+            model = load_model_cached(setup, which)
+            by_which[which] = {name: sequence_depth_scores(model, data.open_kitti_sequence(setup.root, name))
+                               for name in setup.sequences}
+        out[label] = by_which[which]
+    return out
+
+
+def depth_table(depth: dict[str, dict[str, dict | None]]) -> str:
+    """Markdown of :func:`depth_by_run`'s result: one row per sequence, run and scaling
+    (``raumvo_jax.eval.format_depth_table``); a line "no ground truth" names the sequences
+    without ground-truth depth."""
+    from raumvo_jax.eval import format_depth_table
+
+    rows = {f"{name} {label}": scores for label, per_seq in depth.items() for name, scores in per_seq.items()
+            if scores is not None}
+    missing = sorted({name for per_seq in depth.values() for name, scores in per_seq.items() if scores is None})
+    text = "Depth of each run's checkpoint (Eigen et al.'s errors, 0.001-80 m, no crop):\n\n"
+    text += format_depth_table(rows) if rows else ""
+    if missing:
+        text += f"\nDepth: no ground truth for sequence(s) {', '.join(missing)}.\n"
+    return text
 
 
 def run_table_experiment(name: str, description: str, config: dict, paper_table: dict, title: str, argv=None, *,
@@ -274,26 +312,33 @@ def run_table_experiment(name: str, description: str, config: dict, paper_table:
     of ``paper_table`` -> ``extra_tables(setup, results) -> [paths]`` (optional, e.g. solver
     diagnostics) -> one trajectory PNG per sequence -> ``NAME.json`` -> the printed list of
     paths. ``title`` may hold ``{where}`` ("synthetic world" or "KITTI"); ``config`` may name
-    ``"metrics"`` (default: all of :data:`METRICS`).
+    ``"metrics"`` (default: all of :data:`METRICS`) and ``"depth": True``: then the depth errors
+    of each run's checkpoint (:func:`depth_by_run`) follow the odometry table in ``NAME.md``
+    (:func:`depth_table`) and go to ``NAME.json`` under ``"depth"``.
 
     Returns ``{"scores": {label: evaluate dict}, "paths": [...], "results": {label: {seq:
-    OdometryResult}}}``.
+    OdometryResult}}, "depth": depth_by_run's dict or None}``.
     """
     started = time.time()
     args = parse_args(name, description, config, argv)
     setup = prepare(args, config, kitti_sequences=config["kitti_sequences"])
     results = run_modes(setup, config["runs"])
     scores = score_runs(setup, results)
+    depth = depth_by_run(setup, config["runs"]) if config.get("depth") else None
     where = "synthetic world" if setup.synthetic else "KITTI"
     paths = write_scores_table(setup, name, title.format(where=where), scores, config["runs"], paper_table,
-                               config["paper_rows"], config.get("metrics", METRICS))
+                               config["paper_rows"], config.get("metrics", METRICS),
+                               notes=() if depth is None else (depth_table(depth),))
     if extra_tables is not None:
         paths += extra_tables(setup, results)
     paths += plot_trajectories(setup, {label: {k: r.T_w_cam for k, r in res.items()} for label, res in results.items()},
                                name)
-    paths.append(write_json(setup.out, name, {"scores": scores, "runs": config["runs"], "fallbacks": fallbacks(results)}))
+    record = {"scores": scores, "runs": config["runs"], "fallbacks": fallbacks(results)}
+    if depth is not None:
+        record["depth"] = depth
+    paths.append(write_json(setup.out, name, record))
     report(name, paths, started)
-    return {"scores": scores, "paths": paths, "results": results}
+    return {"scores": scores, "paths": paths, "results": results, "depth": depth}
 
 
 def run_script(main) -> None:

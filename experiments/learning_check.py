@@ -3,6 +3,9 @@
 Simple-Mono-VO (best phase-1 checkpoint, pose network alone), RAUM-VO (best phase-2
 checkpoint with F2F rotations from the match cache) and the phase-2 network alone, against a
 constant-velocity baseline (the same forward motion every frame: a straight line, 7-DoF aligned).
+Beside the odometry, the depth errors of each checkpoint's depth network on the sequences with
+ground-truth depth (the synthetic world's; "no ground truth" otherwise): means over sequences
+and per sequence, per-image and per-sequence median scaling.
 
     python experiments/learning_check.py --run RUN --data TEST_ROOT [--seqs 09 10] [--out result.json]
         [--f2f-robust consensus]
@@ -35,7 +38,7 @@ def main(argv=None) -> int:
 
     from raumvo_jax import odometry
     from raumvo_jax._atomic import atomic_write_text
-    from raumvo_jax._epoch_eval import odometry_settings
+    from raumvo_jax._epoch_eval import mean_depth_scores, odometry_settings, sequence_depth_scores
     from raumvo_jax.data import open_kitti_sequence, split_names
     from raumvo_jax.eval import average_metrics, evaluate_sequence
     from raumvo_jax.features.cache import load_match_cache
@@ -66,7 +69,8 @@ def main(argv=None) -> int:
         T_rel = np.broadcast_to(np.eye(4), (n - 1, 4, 4)).copy()
         T_rel[:, 2, 3] = 1.0
         per_seq[seq.name] = scores(seq, se3.accumulate(T_rel))
-    results["constant_velocity"] = summary(per_seq)
+    results["constant_velocity"] = {**summary(per_seq), "depth": None}
+    depth_of = {}  # which -> the checkpoint's depth errors (one depth network per checkpoint)
     # the odometry of `raumvo odometry`, with the settings the run trained with
     for which, label, mode in (("simple_mono_vo", "simple_mono_vo", "pose_net"), ("raumvo", "raumvo_network", "pose_net"),
                                ("raumvo", "raumvo", "raumvo")):
@@ -83,12 +87,24 @@ def main(argv=None) -> int:
             per_seq[seq.name] = scores(seq, result.T_w_cam)
             if mode == "raumvo":
                 used.append(result.diagnostics.rotation_source == "f2f")
+        if which not in depth_of:
+            per_depth = {seq.name: sequence_depth_scores(model, seq) for seq in sequences}
+            means = mean_depth_scores(per_depth)
+            depth_of[which] = None if means is None else {**means, "sequences": per_depth}
         results[label] = {**summary(per_seq), "epoch": model.meta.get("epoch"),
-                          "f2f_success": float(np.mean(np.concatenate(used))) if used else None}
-    print(f"{'method':<20} {'t_err %':>8} {'r_err deg/100m':>15} {'ATE m':>8}")
+                          "f2f_success": float(np.mean(np.concatenate(used))) if used else None,
+                          "depth": depth_of[which]}
+    print(f"{'method':<20} {'t_err %':>8} {'r_err deg/100m':>15} {'ATE m':>8} {'abs_rel med':>12} "
+          f"{'abs_rel seq':>12} {'a1 med':>7}")
+    fmt = lambda v, digits=2: "n/a" if v is None else f"{v:.{digits}f}"  # noqa: E731
     for label, ev in results.items():
-        fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
-        print(f"{label:<20} {fmt(ev['t_err']):>8} {fmt(ev['r_err']):>15} {fmt(ev['ate']):>8}")
+        depth = ev["depth"] or {}
+        med, seqmed = depth.get("median", {}), depth.get("sequence_median", {})
+        print(f"{label:<20} {fmt(ev['t_err']):>8} {fmt(ev['r_err']):>15} {fmt(ev['ate']):>8} "
+              f"{fmt(med.get('abs_rel'), 3):>12} {fmt(seqmed.get('abs_rel'), 3):>12} {fmt(med.get('a1'), 3):>7}")
+    no_depth = [seq.name for seq in sequences if seq.depth_paths is None]
+    if no_depth:
+        print(f"depth: no ground truth for sequence(s) {', '.join(no_depth)}")
     line = json.dumps({"learning_check": results, "run": args.run, "data": args.data, "f2f_robust": args.f2f_robust})
     if args.out:
         atomic_write_text(args.out, line + "\n")

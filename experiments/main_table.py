@@ -2,7 +2,8 @@
 
 Simple-Mono-VO is the phase-1 network's own poses (mode ``pose_net``); RAUM-VO is the
 phase-2 network with F2F's rotation (mode ``raumvo``, F2F started from the network's
-rotation). On KITTI (``--kitti ROOT --checkpoint CKPT``) the peers' published numbers are
+rotation). A second table gives the depth errors of both checkpoints where the sequences have
+ground-truth depth (the synthetic world's; KITTI's odometry sequences have none here). On KITTI (``--kitti ROOT --checkpoint CKPT``) the peers' published numbers are
 printed beside ours; on the synthetic world (the default) they are printed as a separate
 block, for the table's shape only.
 
@@ -22,6 +23,7 @@ CONFIG = {
         "Simple-Mono-VO": {"which": "simple_mono_vo", "mode": "pose_net"},
         "RAUM-VO": {"which": "raumvo", "mode": "raumvo", "f2f_init": "pose_net"},
     },
+    "depth": True,   # the depth errors of both checkpoints, as a second table (no ground truth on KITTI)
     "paper_rows": {"ORB-SLAM2 (w/o LC)": "ORB-SLAM2 (w/o LC)", "VISO2": "VISO2", "SfM-Learner": "SfM-Learner",
               "SC-SfMLearner": "SC-SfMLearner", "Simple-Mono-VO": "Simple-Mono-VO", "DF-VO (Mono)": "DF-VO (Mono)",
               "RAUM-VO": "RAUM-VO"},

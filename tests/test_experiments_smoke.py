@@ -58,6 +58,25 @@ def test_main_table_writes_ours_and_the_papers_rows(work, tmp_path, capsys):
     record = json.loads((tmp_path / "main_table.json").read_text())
     assert set(record["fallbacks"]["RAUM-VO"]["09"]["rotation_source"]) <= {"f2f", "pose_net"}
     assert result["scores"]["RAUM-VO"]["sequences"]["09"]["frames"] == 8
+    # the second table: both checkpoints' depth against the world's exact depth, both scalings
+    assert "| 09 RAUM-VO | sequence_median |" in (tmp_path / "main_table.md").read_text()
+    for label in ("Simple-Mono-VO", "RAUM-VO"):
+        for scaling in ("median", "sequence_median"):
+            depth = record["depth"][label]["09"][scaling]
+            assert depth["num_images"] == 8 and 0.0 < depth["abs_rel"] and 0.0 <= depth["a1"] <= 1.0
+    # two checkpoints, two depth networks: not the same numbers
+    assert record["depth"]["Simple-Mono-VO"]["09"]["median"] != record["depth"]["RAUM-VO"]["09"]["median"]
+
+
+def test_depth_table_says_no_ground_truth_where_a_sequence_has_none():
+    import _common
+
+    scores = {"median": {**dict.fromkeys(("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"), 0.5),
+                         "scale_median": 1.0, "scale_std": 0.0, "num_images": 3, "num_pixels": 30}}
+    text = _common.depth_table({"RAUM-VO": {"09": scores, "10": None}, "Simple-Mono-VO": {"09": None, "10": None}})
+    assert "| 09 RAUM-VO | median | 0.500 |" in text and "09 Simple-Mono-VO" not in text
+    assert "no ground truth for sequence(s) 09, 10." in text
+    assert _common.depth_table({"RAUM-VO": {"00": None}}).strip().endswith("no ground truth for sequence(s) 00.")
 
 
 def test_gt_rotation_substitution_removes_the_rotation_error(work, tmp_path):
@@ -157,5 +176,12 @@ def test_learning_check_scores_each_checkpoint_against_constant_velocity(work, t
     assert json.loads(out.read_text())["f2f_robust"] is None  # the run's own (plain) F2F
     for label, scores in record.items():
         assert scores["ate"] >= 0 and set(scores["sequences"]) == {"09"}, label
+    # depth beside the odometry: one depth network per checkpoint (raumvo_network is raumvo's)
+    assert record["constant_velocity"]["depth"] is None
+    assert record["raumvo_network"]["depth"] == record["raumvo"]["depth"]
+    for label in ("simple_mono_vo", "raumvo"):
+        depth = record[label]["depth"]
+        assert set(depth) == {"median", "sequence_median", "sequences"} and set(depth["sequences"]) == {"09"}
+        assert depth["median"]["abs_rel"] == depth["sequences"]["09"]["median"]["abs_rel"] > 0
     # the straight constant-velocity line and the network's trajectories are different estimates
     assert record["constant_velocity"]["ate"] != record["raumvo"]["ate"]
