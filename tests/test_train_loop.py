@@ -366,3 +366,28 @@ def test_epoch_evaluation_is_the_odometry_of_the_cli_with_the_runs_settings(full
                 assert metrics[key] is None, (mode, key)
             else:
                 assert expected[key] == pytest.approx(float(metrics[key]), rel=1e-6), (mode, key)
+
+
+def test_depth_frames_spread_evenly_and_means_skip_sequences_without_depth():
+    from raumvo_jax._epoch_eval import depth_frame_indices, mean_depth_scores
+
+    assert depth_frame_indices(120, 16).tolist() == [round(k * 119 / 15) for k in range(16)]
+    assert depth_frame_indices(120, 16)[[0, -1]].tolist() == [0, 119]
+    assert depth_frame_indices(6, 16).tolist() == depth_frame_indices(6, None).tolist() == list(range(6))
+    assert depth_frame_indices(5, 1).tolist() == [0]
+    with pytest.raises(ValueError, match="must be >= 1, got 0"):
+        depth_frame_indices(5, 0)
+    with pytest.raises(ValueError, match="0 frames"):
+        depth_frame_indices(0, 3)
+
+    def scores(v, n):
+        row = {**dict.fromkeys(("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"), v),
+               "scale_median": 2.0 * v, "scale_std": 0.0, "num_images": n, "num_pixels": 10 * n}
+        return {"median": row, "sequence_median": {**row, "abs_rel": v + 1.0}}
+
+    means = mean_depth_scores({"00": scores(0.2, 3), "01": None, "02": scores(0.4, 5)})
+    assert means["sequences"] == ["00", "02"]
+    assert means["median"]["abs_rel"] == pytest.approx(0.3) and means["sequence_median"]["abs_rel"] == pytest.approx(1.3)
+    assert means["median"]["scale_median"] == pytest.approx(0.6)
+    assert (means["median"]["num_images"], means["median"]["num_pixels"]) == (8, 80)
+    assert mean_depth_scores({"00": None}) is None and mean_depth_scores({}) is None
