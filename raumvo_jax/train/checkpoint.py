@@ -18,25 +18,38 @@ number of finished epochs), ``phase``, ``loader`` (sampler state),
 evaluation), ``metrics`` (the evaluation it was chosen by), ``epoch_sums`` /
 ``epoch_steps`` / ``epoch_skipped`` (the running epoch's sums over its finite
 steps, its steps, its skipped steps)).
+
+Crash safety. Orbax writes a step into ``<step>.orbax-checkpoint-tmp`` (its items into
+``state.orbax-checkpoint-tmp`` / ``meta.orbax-checkpoint-tmp`` inside it) and renames it to
+``<step>`` when everything is written, so a step folder without that suffix is complete; a
+kill can leave the temporary folder behind, or, with ``max_to_keep=1``, two complete steps
+(the new one renamed, the old one not yet deleted; the newest is the checkpoint). At the
+start of a run :func:`discard_after` removes every temporary folder and every best
+checkpoint newer than the step being resumed (one written by a run killed before it saved
+``latest`` at that step: the resumed run writes it again), so the next save never meets a
+step that exists already; :func:`save_checkpoint` replaces a step that does anyway.
 """
 
 from __future__ import annotations
 
 import os
 import pathlib
+import shutil
 
 import jax
 import orbax.checkpoint as ocp
 
 from raumvo_jax._atomic import atomic_write_text
 from raumvo_jax.configs import read_json, to_json
+from raumvo_jax.train.crash_points import crash_point
 from raumvo_jax.train.distributed import host_value
 from raumvo_jax.train.state import TrainState
 
 __all__ = ["CHECKPOINT_KINDS", "state_to_tree", "tree_to_state", "save_checkpoint", "restore_checkpoint",
-           "latest_step", "write_run_config", "read_run_config"]
+           "latest_step", "discard_after", "write_run_config", "read_run_config"]
 
 CHECKPOINT_KINDS = ("latest", "simple_mono_vo", "raumvo")
+_TMP_SUFFIX = ".orbax-checkpoint-tmp"  # orbax's name for a step it has not committed (orbax.checkpoint.utils)
 
 
 def state_to_tree(state: TrainState) -> dict:
@@ -57,12 +70,20 @@ def _manager(run_dir, kind: str) -> ocp.CheckpointManager:
 
 
 def save_checkpoint(run_dir, kind: str, state: TrainState, meta: dict) -> None:
-    """Write ``state`` and ``meta`` as checkpoint ``kind`` at ``state.step`` (orbax writes atomically)."""
+    """Write ``state`` and ``meta`` as checkpoint ``kind`` at ``state.step`` (orbax writes atomically).
+
+    A complete checkpoint of the same step (left by a run killed before it could go on) is
+    replaced: the one written last is the one kept.
+    """
     step = int(host_value(state.step))
     with _manager(run_dir, kind) as manager:
+        if step in manager.all_steps():
+            manager.delete(step)
+        crash_point("checkpoint_started")
         manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state_to_tree(state)),
                                                    meta=ocp.args.JsonSave(meta)), force=True)
         manager.wait_until_finished()
+    crash_point("checkpoint_committed")
 
 
 def latest_step(run_dir, kind: str):
@@ -72,6 +93,30 @@ def latest_step(run_dir, kind: str):
         return None
     with _manager(run_dir, kind) as manager:
         return manager.latest_step()
+
+
+def discard_after(run_dir, step: int) -> list[str]:
+    """Remove what a killed run left that the run resuming at ``step`` writes again; returns the paths.
+
+    Every uncommitted orbax folder (``*.orbax-checkpoint-tmp*``, of any kind), and the steps of
+    the best checkpoints (``simple_mono_vo``, ``raumvo``) after ``step`` (0 for a run starting
+    afresh). ``latest`` itself is never newer than the step resumed from it.
+    """
+    removed = []
+    for kind in CHECKPOINT_KINDS:
+        folder = pathlib.Path(run_dir) / "checkpoints" / kind
+        if not folder.is_dir():
+            continue
+        for entry in sorted(folder.iterdir()):
+            stale = _TMP_SUFFIX in entry.name or (kind != "latest" and entry.name.isdigit() and int(entry.name) > step)
+            if not stale:
+                continue
+            if entry.is_dir():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+            removed.append(os.fspath(entry))
+    return removed
 
 
 def restore_checkpoint(run_dir, kind: str, template: TrainState):

@@ -35,7 +35,9 @@ import jax
 from raumvo_jax import configs
 from raumvo_jax._atomic import atomic_write_text
 from raumvo_jax.train import distributed
-from raumvo_jax.train.checkpoint import latest_step, restore_checkpoint, save_checkpoint, write_run_config
+from raumvo_jax.train.checkpoint import (discard_after, latest_step, restore_checkpoint, save_checkpoint,
+                                         write_run_config)
+from raumvo_jax.train.crash_points import crash_point
 from raumvo_jax.train.state import create_train_state, learning_rate, set_learning_rate
 from raumvo_jax.train.step import make_mesh, make_train_step, replicate, shard_batch
 
@@ -123,12 +125,45 @@ def _prepare_workdir(workdir: pathlib.Path, config, overwrite: bool) -> bool:
 
 
 def _truncate_log(path: pathlib.Path, key: str, last: int) -> None:
-    """Drop records written after the checkpoint being resumed (they will be redone)."""
+    """Keep the records of ``path`` (JSON lines) whose ``key`` is at most ``last``; drop the rest.
+
+    The records written after the checkpoint being resumed (they will be written again), and a
+    last line without its newline (a write cut by a kill). Rewritten atomically, so a kill
+    here leaves the old file or the new one.
+    """
     if not path.is_file():
         return
-    with open(path) as f:
-        lines = [ln for ln in f if ln.strip() and json.loads(ln).get(key, -1) <= last]
-    atomic_write_text(path, "".join(lines))
+    text = path.read_text()
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines.pop()
+    kept = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise TrainingError(f"{path}: line {number} is not a JSON record ({exc.msg}); "
+                                f"the run folder was edited by hand?") from None
+        if record.get(key, -1) <= last:
+            kept.append(line)
+    if "".join(kept) != text:
+        atomic_write_text(path, "".join(kept))
+
+
+def _append_record(log, record: dict) -> None:
+    """Write ``record`` as one JSON line and flush it (crash points: half of the line written, all of it)."""
+    line = json.dumps(record) + "\n"
+
+    def half_written():
+        log.write(line[: len(line) // 2])
+        log.flush()
+
+    crash_point("log_line_half", before_kill=half_written)
+    log.write(line)
+    log.flush()
+    crash_point("log_line_written")
 
 
 def _scalars(metrics) -> dict:
@@ -144,7 +179,12 @@ def _fresh_meta() -> dict:
 
 
 def _initial_state(config, workdir: pathlib.Path, resume: bool, loader, primary: bool):
-    """``(state, meta)``: :func:`create_train_state` from ``seed``, or the ``latest`` checkpoint on resume."""
+    """``(state, meta)``: :func:`create_train_state` from ``seed``, or the ``latest`` checkpoint on resume.
+
+    On the primary, everything written after that point by a run that was killed is removed
+    first (it is written again): uncommitted checkpoint folders, best checkpoints of later
+    steps, and the log records of later steps and epochs (all of them for a fresh start).
+    """
     state = create_train_state(jax.random.key(config.seed), config.model, config.optim, config.data.image_size)
     meta = _fresh_meta()
     if resume:
@@ -154,10 +194,11 @@ def _initial_state(config, workdir: pathlib.Path, resume: bool, loader, primary:
         if jax.process_count() > 1:  # the primary's state: epoch and position are common, the seed is ours
             saved = {**saved, "sampler": {**saved["sampler"], "seed": loader.sampler.seed}}
         loader.load_state_dict(saved)
-        if primary:
-            _truncate_log(workdir / "metrics_steps.jsonl", "step", int(state.step))
-            _truncate_log(workdir / "metrics_epochs.jsonl", "epoch", int(meta["epoch"]) - 1)
-        distributed.barrier("raumvo_truncate_logs")
+    if primary:
+        discard_after(workdir, int(state.step))
+        _truncate_log(workdir / "metrics_steps.jsonl", "step", int(state.step))
+        _truncate_log(workdir / "metrics_epochs.jsonl", "epoch", int(meta["epoch"]) - 1)
+    distributed.barrier("raumvo_truncate_logs")
     return state, meta
 
 
@@ -190,6 +231,7 @@ def train_epoch(state, step_fn, loader, mesh, meta: dict, steps_log, *, log_ever
             t_last = now
             meta["epoch_steps"] += 1
             step = int(distributed.host_value(state.step))
+            crash_point("step_done")
             if scalars["skipped"]:
                 meta["epoch_skipped"] += 1
                 print(f"step {step}: non-finite loss or gradient, update skipped "
@@ -198,8 +240,7 @@ def train_epoch(state, step_fn, loader, mesh, meta: dict, steps_log, *, log_ever
                 for k, v in scalars.items():
                     sums[k] = sums.get(k, 0.0) + v
             if step % log_every == 0 or scalars["skipped"]:
-                steps_log.write(json.dumps({"step": step, "epoch": epoch, "phase": phase, **scalars}) + "\n")
-                steps_log.flush()
+                _append_record(steps_log, {"step": step, "epoch": epoch, "phase": phase, **scalars})
             bar.set_postfix(loss=f"{scalars['loss']:.4f}", s_step=f"{scalars['step_s']:.2f}")
             bar.update(1)
             done += 1
@@ -273,6 +314,7 @@ def save_best(workdir, state, meta: dict, loader, phase: int, score, evaluation:
     meta["best"][kind] = score
     save_checkpoint(workdir, kind, state, {**meta, "epoch": meta["epoch"] + 1, "metrics": evaluation,
                                            "loader": loader.state_dict()})
+    crash_point("best_saved")
     return True
 
 
@@ -372,8 +414,9 @@ def train(config, data_root, workdir, *, evaluate: Callable | None = None, data=
                 meta, switched = switch_phase(meta, means["photometric"], config.train)
                 if switched:
                     record["phase_switch"] = True
-            epochs_log.write(json.dumps(record) + "\n")
-            epochs_log.flush()
+                    crash_point("phase_switch")
+            _append_record(epochs_log, record)
+            crash_point("epoch_record_written")
             if progress:
                 ev = record.get("eval", {})
                 print(f"epoch {epoch} phase {phase}: loss {means['loss']:.4f} photometric {means['photometric']:.4f} "

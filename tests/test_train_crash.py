@@ -1,0 +1,260 @@
+"""A training run killed (SIGKILL) at any instant and started again with the same command ends as if never stopped.
+
+The property (issue 17): after any number of kills and restarts, the final parameters, batch
+statistics, optimizer state, rng, step, loader position and loop bookkeeping of ``latest`` and of
+both best checkpoints (``simple_mono_vo``, ``raumvo``), and both metrics logs, equal those of an
+uninterrupted run - bitwise for arrays, records equal once the wall-clock fields (``step_s``) are
+removed - with no duplicate record and no uncommitted orbax folder left.
+
+The run: ``train()`` of the smoke config on a tiny synthetic world, 2 epochs of 2 steps, phase 2
+from epoch 1, no per-epoch evaluation (each phase's best checkpoint is its epoch of the lowest
+mean training loss: one of each phase), started by :data:`_RUNNER` in a subprocess. Every
+subprocess shares the session's XLA compilation cache (tests/_jax_cache.py), so only the first
+compiles. Kill points are deterministic through ``RAUMVO_CRASH_AT=<event>:<n>``
+(raumvo_jax/train/crash_points.py): the events of the loop and the checkpoint writer, and three
+inside orbax's commit, which the runner adds by wrapping orbax's ``async_path.mkdir`` /
+``rename`` (``orbax_tmp_created``: a ``*.orbax-checkpoint-tmp`` folder made; ``orbax_rename``:
+just before an item or step folder is renamed onto its final name; ``orbax_renamed``: just after).
+
+Each subprocess costs ~10-20 s on 2 cores (tracing the two phases' steps dominates), so the
+default test kills a chain of attempts at a chosen subset (see :data:`_CHAIN`); setting
+``RAUMVO_CRASH_EVERY_POINT=1`` also runs a kill at every event occurrence of the reference run
+(``RAUMVO_CRASH_JOBS=N`` runs N at a time), which is how the subset was validated
+(docs/notes/issue-17-crash.md). A last test kills at a random instant (seeded), for what the
+named events miss.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import random
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+import numpy as np
+import pytest
+
+from raumvo_jax import configs
+from raumvo_jax.train.checkpoint import CHECKPOINT_KINDS, latest_step, restore_checkpoint
+from raumvo_jax.train.state import create_train_state
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+OVERRIDES = ["train.max_epochs=2", "train.samples_per_epoch=4", "train.phase2_epoch=1", "loss.rotation=0.0"]
+
+_RUNNER = textwrap.dedent('''
+    import sys
+    import jax
+    jax.config.update("jax_enable_x64", True)  # as tests/conftest.py (the same programs as the other tests)
+    jax.config.update("jax_numpy_rank_promotion", "raise")
+    from orbax.checkpoint._src.path import async_path
+    from raumvo_jax.train.crash_points import crash_point
+
+    _rename, _mkdir = async_path.rename, async_path.mkdir
+
+    async def rename(src, dst, *args, **kwargs):
+        crash_point("orbax_rename")
+        await _rename(src, dst, *args, **kwargs)
+        crash_point("orbax_renamed")
+
+    async def mkdir(path, *args, **kwargs):
+        await _mkdir(path, *args, **kwargs)
+        if ".orbax-checkpoint-tmp" in str(path):
+            crash_point("orbax_tmp_created")
+
+    async_path.rename, async_path.mkdir = rename, mkdir
+    from raumvo_jax import configs
+    from raumvo_jax.train.loop import train
+    train(configs.load("smoke", {overrides!r}), sys.argv[1], sys.argv[2], progress=False)
+''').format(overrides=OVERRIDES)
+
+# The chain of the default test: each attempt is killed at its point (counted from that
+# attempt's start), the next one restarts the same command; the last runs to the end.
+# (n-th occurrence in a run of 2 epochs x 2 steps: checkpoint saves are best simple_mono_vo at
+# step 2, latest 2, best raumvo 4, latest 4; each save renames its two items, then the step folder.)
+_CHAIN = [
+    "orbax_rename:6",          # fresh: the first `latest` written, its step folder not yet renamed (the
+                               # issue's case); a best checkpoint of that step exists, the restart saves over it
+    "log_line_half:3",         # fresh again: half of epoch 0's record in metrics_epochs.jsonl
+    "checkpoint_committed:2",  # fresh: `latest` committed at step 2 (end of epoch 0, phase switched)
+    "best_saved:1",            # resumed at step 2: best raumvo saved at step 4, `latest` still at step 2
+    "log_line_half:2",         # resumed at step 2: half of step 4's line in metrics_steps.jsonl
+]
+
+
+def _env(**extra) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAUMVO_CRASH")}
+    env.update(JAX_PLATFORMS="cpu", JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2", **extra)
+    return env
+
+
+def _command(world, workdir) -> list[str]:
+    return [sys.executable, "-c", _RUNNER, os.fspath(world), os.fspath(workdir)]
+
+
+def _run(world, workdir, **env) -> subprocess.CompletedProcess:
+    return subprocess.run(_command(world, workdir), capture_output=True, text=True, cwd=REPO, env=_env(**env),
+                          timeout=600)
+
+
+def _finish(world, workdir, attempts: int = 3) -> None:
+    """Run the command (no kill) until it ends normally."""
+    for _ in range(attempts):
+        result = _run(world, workdir)
+        if result.returncode == 0:
+            return
+    raise AssertionError(f"the restarted run failed (exit {result.returncode}):\n{result.stderr[-3000:]}")
+
+
+def _wall_clock_free(x):
+    """``x`` without the wall-clock fields (``step_s``, ``train_step_s``), which no two runs share."""
+    if isinstance(x, dict):
+        return {k: _wall_clock_free(v) for k, v in x.items() if not k.endswith("step_s")}
+    if isinstance(x, list):
+        return [_wall_clock_free(v) for v in x]
+    return x
+
+
+def _outcome(workdir: pathlib.Path) -> dict:
+    """Everything the property compares: each checkpoint's step, arrays and meta; both logs."""
+    config = configs.load("smoke", OVERRIDES)
+    template = create_train_state(jax.random.key(0), config.model, config.optim, config.data.image_size)
+    out = {}
+    for kind in CHECKPOINT_KINDS:
+        folder = workdir / "checkpoints" / kind
+        assert folder.is_dir(), kind
+        leftovers = sorted(p.name for p in folder.iterdir() if not p.name.isdigit())
+        assert leftovers == [], (kind, leftovers)  # no uncommitted orbax folder
+        assert len(list(folder.iterdir())) == 1, (kind, sorted(p.name for p in folder.iterdir()))
+        state, meta = restore_checkpoint(workdir, kind, template)
+        leaves = jax.tree_util.tree_leaves_with_path((state.params, state.batch_stats, state.opt_state,
+                                                      jax.random.key_data(state.rng), state.step, state.num_skipped))
+        out[kind] = {"step": latest_step(workdir, kind), "meta": _wall_clock_free(meta),
+                     "arrays": {jax.tree_util.keystr(p): np.asarray(x) for p, x in leaves}}
+    for name, key in (("metrics_steps.jsonl", "step"), ("metrics_epochs.jsonl", "epoch")):
+        text = (workdir / name).read_text()
+        assert text.endswith("\n"), name
+        records = [_wall_clock_free(json.loads(x)) for x in text.splitlines()]
+        keys = [r[key] for r in records]
+        assert len(set(keys)) == len(keys), (name, keys)  # no duplicate record
+        out[name] = records
+    return out
+
+
+def _assert_same(got: dict, expected: dict, context: str) -> None:
+    for kind in CHECKPOINT_KINDS:
+        assert got[kind]["step"] == expected[kind]["step"], (context, kind)
+        assert got[kind]["meta"] == expected[kind]["meta"], (context, kind)
+        assert got[kind]["arrays"].keys() == expected[kind]["arrays"].keys(), (context, kind)
+        for path, array in expected[kind]["arrays"].items():
+            a = got[kind]["arrays"][path]
+            assert a.dtype == array.dtype and a.shape == array.shape, (context, kind, path)
+            assert a.tobytes() == array.tobytes(), (context, kind, path)  # bitwise
+    for name in ("metrics_steps.jsonl", "metrics_epochs.jsonl"):
+        assert got[name] == expected[name], (context, name)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from raumvo_jax.data import synthesize
+
+    root = tmp_path_factory.mktemp("world")
+    synthesize(os.fspath(root), sequences=[0], num_frames=8, size=(64, 32), seed=3, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def reference(world, tmp_path_factory):
+    """The uninterrupted run: its outcome, its events in order (the kill points) and its wall time (s)."""
+    workdir = tmp_path_factory.mktemp("reference")
+    trace = workdir.parent / "reference_events.txt"
+    start = time.perf_counter()
+    result = _run(world, workdir, RAUMVO_CRASH_TRACE=os.fspath(trace))
+    seconds = time.perf_counter() - start
+    assert result.returncode == 0, result.stderr[-3000:]
+    events = trace.read_text().split()
+    outcome = _outcome(workdir)
+    assert [r["step"] for r in outcome["metrics_steps.jsonl"]] == [1, 2, 3, 4]
+    assert [r["epoch"] for r in outcome["metrics_epochs.jsonl"]] == [0, 1]
+    assert [r.get("best") for r in outcome["metrics_epochs.jsonl"]] == ["simple_mono_vo", "raumvo"]
+    assert {k: outcome[k]["step"] for k in CHECKPOINT_KINDS} == {"latest": 4, "simple_mono_vo": 2, "raumvo": 4}
+    return outcome, events, seconds
+
+
+def _killed_at(world, workdir, point: str) -> None:
+    result = _run(world, workdir, RAUMVO_CRASH_AT=point)
+    assert result.returncode == -signal.SIGKILL, (point, result.returncode, result.stderr[-3000:])
+
+
+def test_killed_at_a_chain_of_points_the_run_ends_as_the_uninterrupted_one(world, reference, tmp_path):
+    """Five kills in a row, then a run to the end: the outcome is the uninterrupted run's.
+
+    The chain covers what broke before (issue 17): a kill while orbax writes the first
+    ``latest`` (the restart starts afresh and meets a best checkpoint of the same step: it used
+    to stop with "Checkpoint for step N already exists" and append duplicate step records), a
+    half-written line in each log, a kill between a best checkpoint's save and ``latest``'s,
+    and restarts from a resumed checkpoint as well as from scratch. Every point is checked to
+    be reached (each attempt must die by SIGKILL).
+    """
+    expected, events, _ = reference
+    for point in _CHAIN:
+        event, n = point.split(":")
+        assert events.count(event) >= int(n), point  # the point exists in a whole run
+        _killed_at(world, tmp_path, point)
+    _finish(world, tmp_path)
+    _assert_same(_outcome(tmp_path), expected, "chain")
+
+
+def _one_kill(world, workdir, point: str, expected: dict) -> str | None:
+    """Kill a fresh run at ``point``, restart it to the end, compare; the failure as text or None."""
+    try:
+        _killed_at(world, workdir, point)
+        _finish(world, workdir)
+        _assert_same(_outcome(workdir), expected, point)
+    except AssertionError as exc:
+        return f"{point}: {exc}"
+    return None
+
+
+@pytest.mark.skipif(os.environ.get("RAUMVO_CRASH_EVERY_POINT") != "1",
+                    reason="a kill at every event of a run: ~70 runs (set RAUMVO_CRASH_EVERY_POINT=1)")
+def test_killed_at_every_event_the_run_ends_as_the_uninterrupted_one(world, reference, tmp_path):
+    """For each event occurrence of the reference run (event ``e``, its ``n``-th time): a fresh run
+    killed there, restarted to the end, ends as the uninterrupted one."""
+    expected, events, _ = reference
+    seen: dict[str, int] = {}
+    points = []
+    for event in events:
+        seen[event] = seen.get(event, 0) + 1
+        points.append(f"{event}:{seen[event]}")
+    jobs = int(os.environ.get("RAUMVO_CRASH_JOBS", "1"))
+    with ThreadPoolExecutor(jobs) as pool:
+        failures = [f for f in pool.map(lambda ip: _one_kill(world, tmp_path / str(ip[0]), ip[1], expected),
+                                        enumerate(points)) if f]
+    print(f"{len(points)} kill points, {len(failures)} failed")
+    assert failures == [], "\n".join(failures)
+
+
+def test_killed_at_a_random_instant_the_run_ends_as_the_uninterrupted_one(world, reference, tmp_path):
+    """A real ``kill -9`` after a random delay (seeded) within the uninterrupted run's wall time, twice,
+    then a run to the end: the same outcome. Catches instants the named events do not mark."""
+    expected, _, seconds = reference
+    rng = random.Random(17)
+    for attempt in range(2):
+        delay = rng.uniform(0.3, 0.9) * seconds
+        child = subprocess.Popen(_command(world, tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                 text=True, cwd=REPO, env=_env())
+        try:
+            child.wait(timeout=delay)
+        except subprocess.TimeoutExpired:
+            child.send_signal(signal.SIGKILL)
+        _, stderr = child.communicate(timeout=600)
+        assert child.returncode in (0, -signal.SIGKILL), (attempt, delay, stderr[-3000:])
+    _finish(world, tmp_path)
+    _assert_same(_outcome(tmp_path), expected, "random")
