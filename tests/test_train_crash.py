@@ -79,12 +79,11 @@ _RUNNER = textwrap.dedent('''
 # (n-th occurrence in a run of 2 epochs x 2 steps: checkpoint saves are best simple_mono_vo at
 # step 2, latest 2, best raumvo 4, latest 4; each save renames its two items, then the step folder.)
 _CHAIN = [
-    "orbax_rename:6",          # fresh: the first `latest` written, its step folder not yet renamed (the
-                               # issue's case); a best checkpoint of that step exists, the restart saves over it
-    "log_line_half:3",         # fresh again: half of epoch 0's record in metrics_epochs.jsonl
-    "checkpoint_committed:2",  # fresh: `latest` committed at step 2 (end of epoch 0, phase switched)
-    "best_saved:1",            # resumed at step 2: best raumvo saved at step 4, `latest` still at step 2
-    "log_line_half:2",         # resumed at step 2: half of step 4's line in metrics_steps.jsonl
+    "orbax_rename:6",   # fresh: the first `latest` written, its step folder not yet renamed (the issue's
+                        # case); the best checkpoint of that step exists, so the fresh restart saves over it
+    "log_line_half:3",  # fresh again: half of epoch 0's record in metrics_epochs.jsonl
+    "best_saved:2",     # fresh: best raumvo saved at step 4, `latest` still at step 2 (phase 2 begun)
+    "log_line_half:2",  # resumed at step 2: half of step 4's line in metrics_steps.jsonl
 ]
 
 
@@ -193,14 +192,14 @@ def _killed_at(world, workdir, point: str) -> None:
 
 
 def test_killed_at_a_chain_of_points_the_run_ends_as_the_uninterrupted_one(world, reference, tmp_path):
-    """Five kills in a row, then a run to the end: the outcome is the uninterrupted run's.
+    """Four kills in a row, then a run to the end: the outcome is the uninterrupted run's.
 
     The chain covers what broke before (issue 17): a kill while orbax writes the first
-    ``latest`` (the restart starts afresh and meets a best checkpoint of the same step: it used
-    to stop with "Checkpoint for step N already exists" and append duplicate step records), a
+    ``latest`` (the restart starts afresh and meets a best checkpoint of the same step: it
+    stopped with "Checkpoint for step 2 already exists", as this test did before the fix), a
     half-written line in each log, a kill between a best checkpoint's save and ``latest``'s,
-    and restarts from a resumed checkpoint as well as from scratch. Every point is checked to
-    be reached (each attempt must die by SIGKILL).
+    restarts from scratch and from a resumed checkpoint, in both phases. Every point is
+    checked to be reached (each attempt must die by SIGKILL, not end or fail).
     """
     expected, events, _ = reference
     for point in _CHAIN:
@@ -218,7 +217,9 @@ def _one_kill(world, workdir, point: str, expected: dict) -> str | None:
         _finish(world, workdir)
         _assert_same(_outcome(workdir), expected, point)
     except AssertionError as exc:
+        print(f"{point}: FAILED", flush=True)
         return f"{point}: {exc}"
+    print(f"{point}: ok", flush=True)
     return None
 
 
@@ -229,10 +230,12 @@ def test_killed_at_every_event_the_run_ends_as_the_uninterrupted_one(world, refe
     killed there, restarted to the end, ends as the uninterrupted one."""
     expected, events, _ = reference
     seen: dict[str, int] = {}
-    points = []
+    occurrences = []
     for event in events:
         seen[event] = seen.get(event, 0) + 1
-        points.append(f"{event}:{seen[event]}")
+        occurrences.append((seen[event], event))
+    # each event's first occurrence first, then the second ones, ...: a run cut short has covered every kind
+    points = [f"{event}:{n}" for n, event in sorted(occurrences, key=lambda x: x[0])]
     jobs = int(os.environ.get("RAUMVO_CRASH_JOBS", "1"))
     with ThreadPoolExecutor(jobs) as pool:
         failures = [f for f in pool.map(lambda ip: _one_kill(world, tmp_path / str(ip[0]), ip[1], expected),
@@ -242,13 +245,20 @@ def test_killed_at_every_event_the_run_ends_as_the_uninterrupted_one(world, refe
 
 
 def test_killed_at_a_random_instant_the_run_ends_as_the_uninterrupted_one(world, reference, tmp_path):
-    """A real ``kill -9`` after a random delay (seeded) within the uninterrupted run's wall time, twice,
-    then a run to the end: the same outcome. Catches instants the named events do not mark."""
+    """A real ``kill -9`` after a random delay (seeded), then a run to the end: the same outcome.
+
+    Catches instants the named events do not mark. The delay is drawn within the length of a
+    run: the reference's at first (which includes its compilation, so it may be too long: a run
+    that ends before its kill tells how long a run takes, and the draw is made again, in a new
+    folder, within 30-95 % of that).
+    """
     expected, _, seconds = reference
     rng = random.Random(17)
-    for attempt in range(2):
-        delay = rng.uniform(0.3, 0.9) * seconds
-        child = subprocess.Popen(_command(world, tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    for attempt in range(3):
+        workdir = tmp_path / str(attempt)
+        delay = rng.uniform(0.3, 0.95) * seconds
+        start = time.perf_counter()
+        child = subprocess.Popen(_command(world, workdir), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                  text=True, cwd=REPO, env=_env())
         try:
             child.wait(timeout=delay)
@@ -256,5 +266,50 @@ def test_killed_at_a_random_instant_the_run_ends_as_the_uninterrupted_one(world,
             child.send_signal(signal.SIGKILL)
         _, stderr = child.communicate(timeout=600)
         assert child.returncode in (0, -signal.SIGKILL), (attempt, delay, stderr[-3000:])
-    _finish(world, tmp_path)
-    _assert_same(_outcome(tmp_path), expected, "random")
+        if child.returncode == -signal.SIGKILL:
+            break
+        seconds = time.perf_counter() - start
+    assert child.returncode == -signal.SIGKILL, "every run ended before its kill"
+    _finish(world, workdir)
+    _assert_same(_outcome(workdir), expected, f"random kill after {delay:.2f} s")
+
+
+def test_discard_after_removes_uncommitted_folders_and_later_best_checkpoints(tmp_path):
+    from raumvo_jax.train.checkpoint import discard_after
+
+    for name in ("latest/2", "latest/4.orbax-checkpoint-tmp", "simple_mono_vo/2", "raumvo/2", "raumvo/4",
+                 "raumvo/6.orbax-checkpoint-tmp/state.orbax-checkpoint-tmp"):
+        (tmp_path / "checkpoints" / name).mkdir(parents=True)
+    removed = discard_after(tmp_path, 2)
+    assert sorted(pathlib.Path(p).relative_to(tmp_path / "checkpoints").as_posix() for p in removed) == [
+        "latest/4.orbax-checkpoint-tmp", "raumvo/4", "raumvo/6.orbax-checkpoint-tmp"]
+    left = sorted(p.relative_to(tmp_path / "checkpoints").as_posix() for p in (tmp_path / "checkpoints").glob("*/*"))
+    assert left == ["latest/2", "raumvo/2", "simple_mono_vo/2"]
+    assert discard_after(tmp_path, 0) == [os.fspath(tmp_path / "checkpoints" / k / "2") for k in ("simple_mono_vo",
+                                                                                                 "raumvo")]
+
+
+def test_truncated_log_keeps_earlier_records_and_drops_a_half_written_line(tmp_path):
+    from raumvo_jax.train.loop import TrainingError, _truncate_log
+
+    log = tmp_path / "metrics_steps.jsonl"
+    log.write_text('{"step": 1}\n{"step": 2}\n{"step": 3}\n{"st')
+    _truncate_log(log, "step", 2)
+    assert log.read_text() == '{"step": 1}\n{"step": 2}\n'
+    log.write_text('{"step": 1}\n{"step": 2, "lo\n{"step": 3}\n')  # a damaged line inside: not ours to guess
+    with pytest.raises(TrainingError, match=r"metrics_steps.jsonl: line 2 is not a JSON record"):
+        _truncate_log(log, "step", 5)
+    assert log.read_text() == '{"step": 1}\n{"step": 2, "lo\n{"step": 3}\n'  # left as it was
+
+
+def test_a_bad_kill_point_setting_is_one_clear_error(monkeypatch):
+    from raumvo_jax.train import crash_points
+
+    monkeypatch.setenv(crash_points.ENV_AT, "step_done")
+    crash_points._settings.cache_clear()
+    try:
+        with pytest.raises(ValueError, match=r"RAUMVO_CRASH_AT='step_done': expected <event>:<n>"):
+            crash_points.crash_point("step_done")
+    finally:
+        monkeypatch.delenv(crash_points.ENV_AT)
+        crash_points._settings.cache_clear()
