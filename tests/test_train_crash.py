@@ -44,6 +44,7 @@ import pytest
 from raumvo_jax import configs
 from raumvo_jax.train.checkpoint import CHECKPOINT_KINDS, latest_step, restore_checkpoint
 from raumvo_jax.train.state import create_train_state
+from test_train_loop import world  # noqa: F401  (the tiny synthetic world: one sequence of 8 frames, 64x32)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 OVERRIDES = ["train.max_epochs=2", "train.samples_per_epoch=4", "train.phase2_epoch=1", "loss.rotation=0.0"]
@@ -160,15 +161,6 @@ def _assert_same(got: dict, expected: dict, context: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    from raumvo_jax.data import synthesize
-
-    root = tmp_path_factory.mktemp("world")
-    synthesize(os.fspath(root), sequences=[0], num_frames=8, size=(64, 32), seed=3, progress=False)
-    return root
-
-
-@pytest.fixture(scope="module")
 def reference(world, tmp_path_factory):
     """The uninterrupted run: its outcome, its events in order (the kill points) and its wall time (s)."""
     workdir = tmp_path_factory.mktemp("reference")
@@ -274,19 +266,41 @@ def test_killed_at_a_random_instant_the_run_ends_as_the_uninterrupted_one(world,
     _assert_same(_outcome(workdir), expected, f"random kill after {delay:.2f} s")
 
 
-def test_discard_after_removes_uncommitted_folders_and_later_best_checkpoints(tmp_path):
+def test_discard_after_removes_uncommitted_folders_later_best_checkpoints_and_older_steps(tmp_path):
     from raumvo_jax.train.checkpoint import discard_after
 
     for name in ("latest/2", "latest/4.orbax-checkpoint-tmp", "simple_mono_vo/2", "raumvo/2", "raumvo/4",
                  "raumvo/6.orbax-checkpoint-tmp/state.orbax-checkpoint-tmp"):
         (tmp_path / "checkpoints" / name).mkdir(parents=True)
+
+    def left():
+        return sorted(p.relative_to(tmp_path / "checkpoints").as_posix() for p in (tmp_path / "checkpoints").glob("*/*"))
+
     removed = discard_after(tmp_path, 2)
     assert sorted(pathlib.Path(p).relative_to(tmp_path / "checkpoints").as_posix() for p in removed) == [
         "latest/4.orbax-checkpoint-tmp", "raumvo/4", "raumvo/6.orbax-checkpoint-tmp"]
-    left = sorted(p.relative_to(tmp_path / "checkpoints").as_posix() for p in (tmp_path / "checkpoints").glob("*/*"))
-    assert left == ["latest/2", "raumvo/2", "simple_mono_vo/2"]
-    assert discard_after(tmp_path, 0) == [os.fspath(tmp_path / "checkpoints" / k / "2") for k in ("simple_mono_vo",
-                                                                                                 "raumvo")]
+    assert left() == ["latest/2", "raumvo/2", "simple_mono_vo/2"]
+    # killed after orbax renamed step 4 and before it deleted step 2: the newest stays
+    for name in ("latest/4", "raumvo/4"):
+        (tmp_path / "checkpoints" / name).mkdir()
+    assert discard_after(tmp_path, 4) == [os.fspath(tmp_path / "checkpoints" / k / "2") for k in ("latest", "raumvo")]
+    assert left() == ["latest/4", "raumvo/4", "simple_mono_vo/2"]
+    assert discard_after(tmp_path, 0) == [os.fspath(tmp_path / "checkpoints" / k / s) for k, s in
+                                          (("simple_mono_vo", "2"), ("raumvo", "4"))]
+    assert left() == ["latest/4"]
+
+
+def test_a_step_saved_twice_keeps_the_last_save(tmp_path):
+    """Orbax refuses a step that exists ("Checkpoint for step N already exists"); ours replaces it."""
+    from raumvo_jax.train.checkpoint import save_checkpoint
+
+    config = configs.load("smoke", OVERRIDES)
+    state = create_train_state(jax.random.key(0), config.model, config.optim, config.data.image_size)
+    save_checkpoint(tmp_path, "raumvo", state, {"saved": 1})
+    save_checkpoint(tmp_path, "raumvo", state.replace(num_skipped=state.num_skipped + 3), {"saved": 2})
+    restored, meta = restore_checkpoint(tmp_path, "raumvo", state)
+    assert meta == {"saved": 2} and int(restored.num_skipped) == int(state.num_skipped) + 3
+    assert [p.name for p in (tmp_path / "checkpoints" / "raumvo").iterdir()] == ["0"]
 
 
 def test_truncated_log_keeps_earlier_records_and_drops_a_half_written_line(tmp_path):

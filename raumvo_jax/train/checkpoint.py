@@ -24,10 +24,10 @@ Crash safety. Orbax writes a step into ``<step>.orbax-checkpoint-tmp`` (its item
 ``<step>`` when everything is written, so a step folder without that suffix is complete; a
 kill can leave the temporary folder behind, or, with ``max_to_keep=1``, two complete steps
 (the new one renamed, the old one not yet deleted; the newest is the checkpoint). At the
-start of a run :func:`discard_after` removes every temporary folder and every best
-checkpoint newer than the step being resumed (one written by a run killed before it saved
-``latest`` at that step: the resumed run writes it again), so the next save never meets a
-step that exists already; :func:`save_checkpoint` replaces a step that does anyway.
+start of a run :func:`discard_after` removes every temporary folder, every best checkpoint
+newer than the step being resumed (one written by a run killed before it saved ``latest`` at
+that step: the resumed run writes it again) and the older of two complete steps, so the next
+save never meets a step that exists already; :func:`save_checkpoint` replaces one that does anyway.
 """
 
 from __future__ import annotations
@@ -96,21 +96,26 @@ def latest_step(run_dir, kind: str):
 
 
 def discard_after(run_dir, step: int) -> list[str]:
-    """Remove what a killed run left that the run resuming at ``step`` writes again; returns the paths.
+    """Remove what a killed run left that the run resuming at ``step`` does not use; returns the paths.
 
-    Every uncommitted orbax folder (``*.orbax-checkpoint-tmp*``, of any kind), and the steps of
-    the best checkpoints (``simple_mono_vo``, ``raumvo``) after ``step`` (0 for a run starting
-    afresh). ``latest`` itself is never newer than the step resumed from it.
+    In every kind's folder: the uncommitted orbax folders (``*.orbax-checkpoint-tmp*``); for
+    the best checkpoints (``simple_mono_vo``, ``raumvo``) the steps after ``step`` (0 for a run
+    starting afresh: the resumed run writes them again); then every step but the newest left
+    (``max_to_keep=1``: a kill after orbax renamed a new step and before it deleted the old
+    one leaves both). ``latest`` itself is never newer than the step resumed from it.
     """
     removed = []
     for kind in CHECKPOINT_KINDS:
         folder = pathlib.Path(run_dir) / "checkpoints" / kind
         if not folder.is_dir():
             continue
-        for entry in sorted(folder.iterdir()):
-            stale = _TMP_SUFFIX in entry.name or (kind != "latest" and entry.name.isdigit() and int(entry.name) > step)
-            if not stale:
-                continue
+        stale = [e for e in folder.iterdir() if _TMP_SUFFIX in e.name]
+        steps = sorted((int(e.name), e) for e in folder.iterdir() if e.name.isdigit())
+        if kind != "latest":
+            stale += [e for s, e in steps if s > step]
+            steps = [(s, e) for s, e in steps if s <= step]
+        stale += [e for _, e in steps[:-1]]
+        for entry in sorted(stale):
             if entry.is_dir():
                 shutil.rmtree(entry)
             else:
