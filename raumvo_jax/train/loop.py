@@ -145,7 +145,7 @@ def _truncate_log(path: pathlib.Path, key: str, last: int) -> None:
             record = json.loads(line)
         except json.JSONDecodeError as exc:
             raise TrainingError(f"{path}: line {number} is not a JSON record ({exc.msg}); "
-                                f"the run folder was edited by hand?") from None
+                                f"a kill only cuts the last line: repair or remove it") from None
         if record.get(key, -1) <= last:
             kept.append(line)
     if "".join(kept) != text:
