@@ -10,7 +10,10 @@ Public API (stable; other stages build on it):
   (a JSON-serialisable dict that identifies the results, stored in match
   caches), ``detect(image, name='image') -> Features`` and ``match(features_a, features_b)
   -> Matches``. ``match_pair`` is ``match(detect(a), detect(b))``; the match
-  cache detects each frame once and matches consecutive frames.
+  cache detects each frame once and matches consecutive frames. A matcher
+  may set ``color = True`` (read with ``getattr``, default False): the match
+  cache then hands ``detect`` RGB frames instead of grey ones (DISK was
+  trained on colour).
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ _REGISTRY: dict[str, tuple[str, str]] = {
     "sift": ("raumvo_jax.features.sift", "SiftMatcher"),
     "orb": ("raumvo_jax.features.sift", "OrbMatcher"),
     "superpoint+superglue": ("raumvo_jax.features.superglue", "SuperGlueMatcher"),
+    "disk+lightglue": ("raumvo_jax.features.disk_lightglue", "DiskLightGlueMatcher"),
 }
 MATCHER_NAMES = tuple(_REGISTRY)
 

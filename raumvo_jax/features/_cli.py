@@ -19,7 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames are resized to this size before matching (default: 640 192)")
     parser.add_argument("--stride", type=int, default=1, help="match frames (i, i + stride) (default: 1)")
     parser.add_argument("--max-keypoints", type=int, default=None,
-                        help="keypoints per image (default: 2000 for sift/orb, 1024 for superpoint+superglue)")
+                        help="keypoints per image (default: 2000 for sift/orb, 1024 for superpoint+superglue "
+                        "and disk+lightglue)")
     parser.add_argument("--superpoint-weights", type=pathlib.Path, default=None,
                         help="superpoint_v1.pth (needs torch) or its .npz state dict")
     parser.add_argument("--superglue-weights", type=pathlib.Path, default=None,

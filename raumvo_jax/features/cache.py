@@ -193,11 +193,13 @@ class _FrameSource:
         self.sequence = open_kitti_sequence(root, sequence, camera=camera, stride=1, min_frames=2)
         self.num_frames = self.sequence.num_frames
 
-    def gray(self, i: int, image_size) -> np.ndarray:
+    def rgb(self, i: int, image_size) -> np.ndarray:
         from raumvo_jax.data import resize_image
 
-        rgb = resize_image(self.sequence.image(i), image_size)
-        return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        return resize_image(self.sequence.image(i), image_size)
+
+    def gray(self, i: int, image_size) -> np.ndarray:
+        return cv2.cvtColor(self.rgb(i, image_size), cv2.COLOR_RGB2GRAY)
 
 
 def _atomic_savez(path: pathlib.Path, **arrays) -> None:
@@ -239,7 +241,8 @@ def build_match_cache(root, sequence: str, matcher: Matcher, *, image_size=(640,
     pairs per resumable chunk; overwrite: replace a cache made with other
     settings instead of refusing. ``frames`` (optional) is an object with
     ``num_frames`` and ``gray(i, image_size) -> (H, W) uint8`` standing in
-    for the folder reader.
+    for the folder reader (and ``rgb(i, image_size) -> (H, W, 3) uint8`` for
+    a matcher with ``color = True``, which detects in RGB frames).
     Returns the path of the cache. An up-to-date cache is left as it is.
     """
     if int(stride) < 1:
@@ -249,6 +252,11 @@ def build_match_cache(root, sequence: str, matcher: Matcher, *, image_size=(640,
     if int(chunk_pairs) < 1:
         raise ValueError(f"chunk_pairs must be >= 1, got {chunk_pairs}")
     source = frames if frames is not None else _FrameSource(root, sequence)
+    color = bool(getattr(matcher, "color", False))
+    if color and not callable(getattr(source, "rgb", None)):
+        raise ValueError(f"matcher {matcher.settings.get('matcher')!r} detects in colour frames, but the frames "
+                         "given have no rgb(i, image_size)")
+    frame = source.rgb if color else source.gray
     num_frames = int(source.num_frames)
     num_pairs = num_frames - int(stride)
     if num_pairs < 1:
@@ -297,7 +305,7 @@ def build_match_cache(root, sequence: str, matcher: Matcher, *, image_size=(640,
 
     def feats(i: int) -> Features:
         if i not in features:
-            features[i] = matcher.detect(source.gray(i, image_size), name=f"sequence {sequence} frame {i}")
+            features[i] = matcher.detect(frame(i, image_size), name=f"sequence {sequence} frame {i}")
         return features[i]
 
     try:

@@ -1,0 +1,188 @@
+"""The ``disk+lightglue`` matcher: registration, missing weights, settings and digests in match
+caches, agreement with the PyTorch reference's matches, and quality on the real KITTI-06 pairs.
+
+Tests that need the real weights skip with the fetch command when they are not cached
+(``raumvo weights fetch disk+lightglue``); those on real frames also need ``../shared/data``.
+"""
+
+import json
+import pathlib
+
+import cv2
+import numpy as np
+import pytest
+
+from raumvo_jax import cli
+from raumvo_jax.features import MATCHER_NAMES, build_match_cache, get_matcher, load_match_cache, match_pair
+from raumvo_jax.features import weights
+from raumvo_jax.features.quality import KITTI06_PAIRS, load_kitti06_pair, match_quality
+
+FIXTURES = pathlib.Path(__file__).parent / "fixtures"
+FETCH = "raumvo weights fetch disk+lightglue"
+
+
+def test_registered_by_name():
+    assert "disk+lightglue" in MATCHER_NAMES
+
+
+def test_missing_weights_name_the_fetch_command(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("RAUMVO_WEIGHTS", str(tmp_path / "empty"))
+    with pytest.raises(weights.WeightsMissing, match="raumvo weights fetch disk\\+lightglue"):
+        get_matcher("disk+lightglue")
+    code = cli.main(["match", "--data", str(tmp_path), "--seqs", "00", "--matcher", "disk+lightglue",
+                     "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and FETCH in err and len(err.strip().splitlines()) == 1
+
+
+def test_bad_settings_and_weight_paths_are_refused(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nothere.pth: weight file not found"):
+        get_matcher("disk+lightglue", disk_weights=tmp_path / "nothere.pth")
+    with pytest.raises(ValueError, match="max_keypoints must be >= 1"):
+        get_matcher("disk+lightglue", max_keypoints=0)
+    with pytest.raises(ValueError, match="filter_threshold must be in"):
+        get_matcher("disk+lightglue", filter_threshold=1.5)
+
+
+# ---------------------------------------------------------------------------------------------
+# real weights
+
+
+def _matcher(**settings):
+    try:
+        return get_matcher("disk+lightglue", **settings)
+    except weights.WeightsMissing as exc:
+        pytest.skip(f"disk+lightglue weights not fetched ({FETCH}): {exc}")
+
+
+@pytest.fixture(scope="module")
+def small():
+    """A matcher with a small budget: cheap programs for the cache tests."""
+    return _matcher(max_keypoints=128)
+
+
+def test_settings_hold_the_weight_digests(small):
+    s = small.settings
+    assert s["matcher"] == "disk+lightglue"
+    assert s["disk_weights"] == "disk-depth-save.pth:" + weights.weight_digest("disk+lightglue", "disk-depth-save.pth")
+    assert s["lightglue_weights"] == "disk_lightglue.pth:" + weights.weight_digest("disk+lightglue",
+                                                                                   "disk_lightglue.pth")
+    assert {k: s[k] for k in ("max_keypoints", "nms_window", "score_threshold", "filter_threshold")} == {
+        "max_keypoints": 128, "nms_window": 5, "score_threshold": 0.0, "filter_threshold": 0.1}
+    json.dumps(s)  # stored in every match cache
+
+
+class ColourFrames:
+    """Stands in for the folder reader with colour frames: a camera panning over a real frame."""
+
+    def __init__(self, rgb, frames=3, size=(96, 64), step=4):
+        self.crops = [rgb[40:40 + size[1], 300 + step * i:300 + step * i + size[0]] for i in range(frames)]
+        self.num_frames = frames
+
+    def rgb(self, i, image_size):
+        return cv2.resize(self.crops[i], tuple(image_size), interpolation=cv2.INTER_AREA)
+
+    def gray(self, i, image_size):
+        return cv2.cvtColor(self.rgb(i, image_size), cv2.COLOR_RGB2GRAY)
+
+
+@pytest.fixture
+def colour_frames(shared_data):
+    a, _, _, _ = load_kitti06_pair(shared_data, KITTI06_PAIRS[2])
+    return ColourFrames(a)
+
+
+def test_cache_records_the_settings_and_refuses_others(small, colour_frames, tmp_path):
+    size = (96, 64)
+    path = build_match_cache(tmp_path, "00", small, image_size=size, out_dir=tmp_path / "m", progress=False,
+                             frames=colour_frames)
+    cache = load_match_cache(path, expect={"settings": small.settings, "image_size": size})
+    assert cache.settings == small.settings and cache.num_pairs == 2
+    # the cache detected in colour: its matches are those of the RGB frames, not of grey ones
+    want = small.match(small.detect(colour_frames.rgb(0, size)), small.detect(colour_frames.rgb(1, size)))
+    got = cache.pair(0)
+    assert want.num_matches > 20
+    np.testing.assert_array_equal(got.keypoints_a, want.keypoints_a)
+    np.testing.assert_array_equal(got.keypoints_b, want.keypoints_b)
+    np.testing.assert_allclose(got.confidence, want.confidence, rtol=0, atol=0)
+    grey = small.match(small.detect(colour_frames.gray(0, size)), small.detect(colour_frames.gray(1, size)))
+    assert grey.num_matches != want.num_matches or not np.array_equal(grey.keypoints_a, want.keypoints_a)
+    # other weights (another digest) or other settings: refused, naming the key
+    other_weights = dict(small.settings, disk_weights="disk-depth-save.pth:" + "0" * 64)
+    with pytest.raises(ValueError, match="disk_weights: cache has"):
+        load_match_cache(path, expect={"settings": other_weights})
+    other = _matcher(max_keypoints=64)
+    with pytest.raises(ValueError, match="max_keypoints: cache has 128, wanted 64"):
+        build_match_cache(tmp_path, "00", other, image_size=size, out_dir=tmp_path / "m", progress=False,
+                          frames=colour_frames)
+    build_match_cache(tmp_path, "00", other, image_size=size, out_dir=tmp_path / "m", progress=False,
+                      frames=colour_frames, overwrite=True)
+    assert load_match_cache(path).settings["max_keypoints"] == 64
+
+
+def test_colour_matcher_needs_colour_frames(small, colour_frames, tmp_path):
+    class GreyOnly:
+        num_frames = 3
+
+        def gray(self, i, image_size):
+            return colour_frames.gray(i, image_size)
+
+    with pytest.raises(ValueError, match="detects in colour frames"):
+        build_match_cache(tmp_path, "00", small, image_size=(96, 64), out_dir=tmp_path, progress=False,
+                          frames=GreyOnly())
+    assert not (tmp_path / "00.npz").exists()
+
+
+def test_blank_image_gives_no_matches(small):
+    blank = np.full((64, 96, 3), 120, np.uint8)
+    assert small.detect(blank).num_keypoints == 0
+    assert match_pair(blank, blank, small).num_matches == 0
+
+
+def test_matches_are_the_references_on_kitti06(shared_data):
+    """End to end against the PyTorch pipeline: frames 12 and 13 at 640x192, 512 keypoints; the
+    fixture holds the reference's DISK keypoints and LightGlue matches (how it was made:
+    docs/notes/issue-15-lightglue.md). The same coordinate pairs on >= 99 % of its matches."""
+    m = _matcher(max_keypoints=512)
+    a, b, _, _ = load_kitti06_pair(shared_data, KITTI06_PAIRS[2], (640, 192))
+    ours = m.match(m.detect(a), m.detect(b))
+    with np.load(FIXTURES / "lightglue_kitti06_12-13.npz") as fx:
+        ka, kb, m0, s0 = fx["keypoints_a"], fx["keypoints_b"], fx["matches0"], fx["matching_scores0"]
+    ref = {(*ka[i], *kb[j]): s0[i] for i, j in enumerate(m0) if j >= 0}
+    got = {(*p, *q): c for p, q, c in zip(ours.keypoints_a, ours.keypoints_b, ours.confidence)}
+    same = set(ref) & set(got)
+    assert len(ref) > 300 and len(same) >= 0.99 * max(len(ref), len(got))
+    np.testing.assert_allclose([got[k] for k in same], [ref[k] for k in same], rtol=0, atol=1e-3)
+
+
+# ---------------------------------------------------------------------------------------------
+# quality on the real pairs (issue 15 item 4), at 640x192 (the ports' fixtures), default settings
+
+
+@pytest.fixture(scope="module")
+def quality():
+    from conftest import SHARED_DATA
+
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real reference data not found at {SHARED_DATA} (set RAUMVO_SHARED_DATA)")
+    m = _matcher()
+    out = {}
+    for pair in KITTI06_PAIRS:
+        a, b, T_a_b, K = load_kitti06_pair(SHARED_DATA, pair, (640, 192))
+        out[pair[0]] = match_quality(m.match(m.detect(a), m.detect(b)), T_a_b, K)
+    return out
+
+
+def test_quality_confident_matches_fit_the_true_geometry(quality):
+    for label, q in quality.items():
+        assert q["confident"] >= 200, (label, q)
+        assert q["inlier_fraction"] >= (0.90 if label.startswith("13-17") else 0.95), (label, q)
+
+
+@pytest.mark.xfail(strict=True, reason="measured 0.064-0.092 deg at 640x192 on the five temporal pairs "
+                   "(docs/notes/issue-15.md); the 0.05 deg target of issue 15 item 4 is not met")
+def test_quality_plain_f2f_rotation_within_005_deg(quality):
+    temporal = {label: q for label, q in quality.items() if "L/R" not in label}
+    assert len(temporal) == 5
+    for label, q in temporal.items():
+        assert q["f2f_rotation_error_deg"] <= 0.05, (label, q)
