@@ -186,3 +186,43 @@ def test_quality_plain_f2f_rotation_within_005_deg(quality):
     assert len(temporal) == 5
     for label, q in temporal.items():
         assert q["f2f_rotation_error_deg"] <= 0.05, (label, q)
+
+
+# ---------------------------------------------------------------------------------------------
+# end to end: `raumvo match` and the odometry take the matcher by name (issue 15 item 5)
+
+
+class _WrongNetwork:
+    """A pose network that always answers a 2 degree yaw and no translation: F2F (started there) must
+    bring the rotations to the truth."""
+
+    image_size = (384, 128)
+    predict_depth = None
+
+    def predict_pose(self, images_a, images_b):
+        vectors = np.zeros((images_a.shape[0], 6), np.float32)
+        vectors[:, 4] = np.deg2rad(2.0)  # (t, omega): omega about the camera's y axis
+        return vectors
+
+
+def test_match_cli_and_odometry_with_disk_lightglue(tmp_path, capsys):
+    from raumvo_jax import odometry
+    from raumvo_jax.data import open_kitti_sequence, synthesize
+    from raumvo_jax.f2f.synthetic import rotation_error_deg
+    from raumvo_jax.geometry import se3
+
+    matcher = _matcher(max_keypoints=256)
+    synthesize(str(tmp_path / "w"), [6], 6, (384, 128), 0, train=[], test=["06"], progress=False)
+    code = cli.main(["match", "--data", str(tmp_path / "w"), "--seqs", "06", "--matcher", "disk+lightglue",
+                     "--max-keypoints", "256", "--image-size", "384", "128", "--no-progress"])
+    assert code == 0 and "06.npz: 5 pairs" in capsys.readouterr().out
+    cache = load_match_cache(tmp_path / "w" / "matches" / "06.npz", expect={"settings": matcher.settings})
+    seq = open_kitti_sequence(str(tmp_path / "w"), "06")
+    truth = se3.rotation(se3.relative_consecutive(np.asarray(seq.poses, np.float64)))
+    settings = odometry.OdometrySettings(mode="raumvo", batch_size=4)
+    for source in ({"match_cache": cache}, {"matcher": matcher}):
+        result = odometry.run_sequence(seq, _WrongNetwork(), settings, progress=False, **source)
+        assert list(result.diagnostics.rotation_source) == ["f2f"] * 5, source
+        assert np.all(result.diagnostics.matches_used > 100), source
+        err = rotation_error_deg(result.T_rel[:, :3, :3], truth)
+        assert np.all(err < 0.2), (source, err)  # the network's is about 2 degrees
