@@ -130,8 +130,8 @@ def main(argv=None) -> int:
         if reference:
             reference.close()
 
-    result = {"benchmark": "match_learned", "pair": "KITTI-06 12-13 colour 640x192", "max_keypoints": args.max_keypoints,
-              "rounds": args.rounds, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    result = {"benchmark": "match_learned", "pair": "KITTI-06 12-13 colour 640x192",
+              "max_keypoints": args.max_keypoints, "rounds": args.rounds, "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "port_first_call_s": round(compile_s, 2), "load_average": os.getloadavg()[0]}
     print(f"detect + match, one 640x192 pair (KITTI-06 12-13), K = {args.max_keypoints}, median of {args.rounds} "
           f"alternating rounds, one thread each (load average {os.getloadavg()[0]:.1f})")

@@ -3,7 +3,8 @@
 The world is issue 7's learning-check test set (``synthesize(WORLD, [6..11], 400, (384, 128), 0,
 train=[], test=[06..11])``; 384x128 is a multiple of 16, as DISK needs), rendered when ``--world``
 is empty. Every sequence is matched through the match cache (``WORLD/matches_<matcher>/NN.npz``,
-resumable) with each matcher at default settings except ``--max-keypoints``; then, for every
+resumable) with each matcher: SIFT at its defaults (issue 7's caches), disk+lightglue with
+``--max-keypoints``; then, for every
 consecutive pair, F2F (``f2f.solve_f2f``, identity start, float32, the matches of confidence
 >= 0.9, at most ``--max-matches`` of them, the most confident, as the odometry keeps them) plain
 (``robust=None``, the paper's) and with ``robust="consensus"``. A trajectory made of F2F's
@@ -89,7 +90,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seqs", nargs="+", default=SEQUENCES)
     parser.add_argument("--matchers", nargs="+", default=["sift", "disk+lightglue"])
     parser.add_argument("--frames", type=int, default=400, help="frames per sequence (issue 7: 400)")
-    parser.add_argument("--max-keypoints", type=int, default=512, help="keypoints per image of every matcher")
+    parser.add_argument("--max-keypoints", type=int, default=512, help="keypoints per image of disk+lightglue")
     parser.add_argument("--max-matches", type=int, default=512, help="confident matches per pair kept (odometry's)")
     args = parser.parse_args(argv)
     if not (args.world / "synth.json").is_file():
@@ -99,7 +100,7 @@ def main(argv=None) -> int:
         synthesize(str(args.world), indices, args.frames, SIZE, 0, train=[], test=SEQUENCES, progress=False)
     results = json.loads(args.out.read_text()) if args.out.is_file() else {}
     for name in args.matchers:
-        matcher = get_matcher(name, max_keypoints=args.max_keypoints)
+        matcher = get_matcher(name, **({"max_keypoints": args.max_keypoints} if name == "disk+lightglue" else {}))
         for seq_name in args.seqs:
             key = f"{name} {seq_name}"
             if key in results:

@@ -129,7 +129,7 @@ def test_bad_images_are_refused_by_name(bad, message):
 
 
 def test_matcher_registry():
-    assert set(MATCHER_NAMES) == {"sift", "orb", "superpoint+superglue"}
+    assert set(MATCHER_NAMES) == {"sift", "orb", "superpoint+superglue", "disk+lightglue"}
     with pytest.raises(ValueError, match="unknown matcher 'surf'"):
         get_matcher("surf")
     with pytest.raises(ValueError, match="max_keypoints"):
