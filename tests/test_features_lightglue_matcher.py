@@ -226,3 +226,29 @@ def test_match_cli_and_odometry_with_disk_lightglue(tmp_path, capsys):
         assert np.all(result.diagnostics.matches_used > 100), source
         err = rotation_error_deg(result.T_rel[:, :3, :3], truth)
         assert np.all(err < 0.2), (source, err)  # the network's is about 2 degrees
+
+
+def test_f2f_learned_matches_experiment_scores_rotations(tmp_path):
+    """experiments/f2f_learned_matches.py on a 5-frame world (SIFT, the cheap matcher): the JSON row,
+    and its scoring gives 0 for the true rotations and the identity's error for none."""
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+    import f2f_learned_matches as exp
+
+    from raumvo_jax.data import open_kitti_sequence
+    from raumvo_jax.f2f.synthetic import rotation_error_deg
+    from raumvo_jax.geometry import se3
+
+    out = tmp_path / "r.json"
+    assert exp.main(["--world", str(tmp_path / "w"), "--out", str(out), "--seqs", "06", "--matchers", "sift",
+                     "--frames", "5"]) == 0
+    row = json.loads(out.read_text())["sift 06"]
+    assert row["pairs"] == 4 and row["confident_per_pair"] > 50
+    assert set(row) >= {"plain", "consensus"} and row["plain"]["r_err_deg_per_100m"] is None  # 5 frames: < 100 m
+    seq = open_kitti_sequence(str(tmp_path / "w"), "06")
+    truth = se3.rotation(se3.relative_consecutive(np.asarray(seq.poses, np.float64)))
+    exact = exp.score(seq, truth, np.ones(4, bool))
+    assert exact["rpe_rot_deg"] < 1e-4 and exact["pair_error_median_deg"] < 1e-6  # arccos near 1: ~1e-7 rad
+    none = exp.score(seq, truth, np.zeros(4, bool))
+    np.testing.assert_allclose(none["rpe_rot_deg"], np.mean(rotation_error_deg(np.eye(3), truth)), rtol=1e-6)
