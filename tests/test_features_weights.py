@@ -5,7 +5,7 @@ builds itself, or fails as pip does offline), so no network is needed. The last 
 real cached checkpoints (skipped when they have not been fetched) and compares them with
 ``tests/fixtures/torch_checkpoint_sums.json``: keys, shapes, dtypes, float64 sums and absolute sums
 of every tensor as ``torch.load`` (torch 2.13.0+cpu) saw them, written by the reference script
-``/work/ref/scripts/checkpoint_sums.py`` outside the project.
+``SCRATCH/scripts/checkpoint_sums.py`` (SCRATCH: a scratch folder outside the project).
 """
 
 import hashlib
