@@ -4,7 +4,8 @@ The world is issue 7's learning-check test set (``synthesize(WORLD, [6..11], 400
 train=[], test=[06..11])``; 384x128 is a multiple of 16, as DISK needs), rendered when ``--world``
 is empty. Every sequence is matched through the match cache (``WORLD/matches_<matcher>/NN.npz``,
 resumable) with each matcher: SIFT at its defaults (issue 7's caches), disk+lightglue with
-``--max-keypoints``; then, for every
+``--max-keypoints`` (sub-pixel keypoints; ``--no-subpixel``: the reference's integer ones, in
+``matches_disk_lightglue_integer``, labelled ``disk+lightglue-integer``); then, for every
 consecutive pair, F2F (``f2f.solve_f2f``, identity start, float32, the matches of confidence
 >= 0.9, at most ``--max-matches`` of them, the most confident, as the odometry keeps them) plain
 (``robust=None``, the paper's) and with ``robust="consensus"``. A trajectory made of F2F's
@@ -91,6 +92,8 @@ def main(argv=None) -> int:
     parser.add_argument("--matchers", nargs="+", default=["sift", "disk+lightglue"])
     parser.add_argument("--frames", type=int, default=400, help="frames per sequence (issue 7: 400)")
     parser.add_argument("--max-keypoints", type=int, default=512, help="keypoints per image of disk+lightglue")
+    parser.add_argument("--no-subpixel", action="store_true",
+                        help="disk+lightglue with DISK's integer keypoints (the reference's; session 5's numbers)")
     parser.add_argument("--max-matches", type=int, default=512, help="confident matches per pair kept (odometry's)")
     args = parser.parse_args(argv)
     if not (args.world / "synth.json").is_file():
@@ -100,15 +103,17 @@ def main(argv=None) -> int:
         synthesize(str(args.world), indices, args.frames, SIZE, 0, train=[], test=SEQUENCES, progress=False)
     results = json.loads(args.out.read_text()) if args.out.is_file() else {}
     for name in args.matchers:
-        matcher = get_matcher(name, **({"max_keypoints": args.max_keypoints} if name == "disk+lightglue" else {}))
+        learned = {"max_keypoints": args.max_keypoints, "subpixel": not args.no_subpixel}
+        matcher = get_matcher(name, **(learned if name == "disk+lightglue" else {}))
+        tag = f"{name}-integer" if name == "disk+lightglue" and args.no_subpixel else name
         for seq_name in args.seqs:
-            key = f"{name} {seq_name}"
+            key = f"{tag} {seq_name}"
             if key in results:
                 continue
             seq = open_kitti_sequence(str(args.world), seq_name)
             t = time.perf_counter()
             path = build_match_cache(str(args.world), seq_name, matcher, image_size=SIZE, progress=False,
-                                     out_dir=args.world / f"matches_{name.replace('+', '_')}")
+                                     out_dir=args.world / f"matches_{tag.replace('+', '_').replace('-', '_')}")
             match_s = time.perf_counter() - t
             cache = load_match_cache(path, expect={"settings": matcher.settings, "image_size": SIZE})
             K = camera.resize_intrinsics(seq.K, seq.image_size, SIZE) if tuple(seq.image_size) != SIZE else seq.K

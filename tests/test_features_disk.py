@@ -213,6 +213,67 @@ def test_detect_pads_crops_and_masks():
     assert disk._detect._cache_size() == before
 
 
+def _np_newton_offset(heat, r, c):
+    """float64 reference: solve the 2x2 system of the 3x3 central-difference quadratic."""
+    n = heat.astype(np.float64)
+    g = np.array([(n[r, c + 1] - n[r, c - 1]) / 2, (n[r + 1, c] - n[r - 1, c]) / 2])
+    huv = (n[r + 1, c + 1] - n[r + 1, c - 1] - n[r - 1, c + 1] + n[r - 1, c - 1]) / 4
+    A = np.array([[n[r, c + 1] - 2 * n[r, c] + n[r, c - 1], huv], [huv, n[r + 1, c] - 2 * n[r, c] + n[r - 1, c]]])
+    return -np.linalg.solve(A, g), A
+
+
+def test_subpixel_offsets_recover_the_peak_of_a_quadratic():
+    """On a sampled quadratic the 3x3 fit is exact: the offset lands on its peak (closed form)."""
+    v, u = np.mgrid[0:24, 0:32].astype(np.float64)
+    peaks = [(10.3, 7.8), (20.0, 15.0), (5.45, 19.6), (25.62, 4.45)]
+    for (u0, v0) in peaks:
+        du, dv = u - u0, v - v0
+        heat = 50.0 - (1.3 * du ** 2 + 0.9 * dv ** 2 + 0.4 * du * dv)  # negative definite, tilted
+        r, c = np.unravel_index(np.argmax(heat), heat.shape)
+        got = np.asarray(disk.subpixel_offsets(jnp.asarray(heat, jnp.float32), jnp.array([r]), jnp.array([c])))[0]
+        np.testing.assert_allclose([c + got[0], r + got[1]], [u0, v0], atol=2e-4)
+
+
+def test_subpixel_offsets_match_float64_newton_step_and_refuse_non_maxima():
+    rng = np.random.default_rng(7)
+    heat = rng.normal(size=(20, 30)).astype(np.float32)
+    rows, cols = np.meshgrid(np.arange(20), np.arange(30), indexing="ij")
+    rows, cols = rows.ravel(), cols.ravel()
+    got = np.asarray(disk.subpixel_offsets(jnp.asarray(heat), jnp.asarray(rows), jnp.asarray(cols)))
+    kept = 0
+    for k, (r, c) in enumerate(zip(rows, cols)):
+        if r in (0, 19) or c in (0, 29):
+            assert not got[k].any(), (r, c)  # the border: no 3x3 neighbourhood
+            continue
+        offset, A = _np_newton_offset(heat, r, c)
+        maximum = A[0, 0] < 0 and np.linalg.det(A) > 0
+        if maximum and np.all(np.abs(offset) <= 0.5):
+            np.testing.assert_allclose(got[k], offset, atol=1e-5)
+            kept += 1
+        elif not (maximum and np.all(np.abs(offset) <= 0.5 + 1e-5)):  # saddles, minima, steps beyond the pixel
+            assert not got[k].any(), (r, c, offset)
+    assert kept > 5
+
+
+def test_detect_subpixel_moves_keypoints_only():
+    variables = disk_variables(_random_state_dict(3))
+    image = np.random.default_rng(4).random((37, 50, 3)).astype(np.float32)
+    plain = detect_disk(variables, image, max_keypoints=300, nms_window=3, score_threshold=-np.inf)
+    fine = detect_disk(variables, image, max_keypoints=300, nms_window=3, score_threshold=-np.inf, subpixel=True)
+    mask = np.asarray(plain.mask)
+    np.testing.assert_array_equal(np.asarray(fine.mask), mask)
+    for field in ("scores", "descriptors"):
+        np.testing.assert_array_equal(np.asarray(getattr(fine, field)), np.asarray(getattr(plain, field)))
+    padded = np.pad(image, ((0, 11), (0, 14), (0, 0)))
+    heat = np.asarray(jax.jit(DISK().apply)(variables, jnp.asarray(padded[None]))[0][0, :37, :50])
+    integer = np.asarray(plain.keypoints)[mask].astype(int)
+    want = np.asarray(disk.subpixel_offsets(jnp.asarray(heat), jnp.asarray(integer[:, 1]), jnp.asarray(integer[:, 0])))
+    moved = np.asarray(fine.keypoints)[mask] - integer
+    np.testing.assert_allclose(moved, want, atol=1e-4)
+    assert np.abs(moved).max() <= 0.5 and (np.abs(moved).sum(1) > 0).mean() > 0.5
+    assert not np.asarray(fine.keypoints)[~mask].any()
+
+
 def test_detect_input_errors():
     variables = disk_variables(_random_state_dict(5))
     with pytest.raises(ValueError, match=r"detect_disk: 'image' must be \(H, W, 3\) RGB, got \(32, 32\)"):

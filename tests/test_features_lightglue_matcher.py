@@ -42,6 +42,16 @@ def test_bad_settings_and_weight_paths_are_refused(tmp_path):
         get_matcher("disk+lightglue", max_keypoints=0)
     with pytest.raises(ValueError, match="filter_threshold must be in"):
         get_matcher("disk+lightglue", filter_threshold=1.5)
+    with pytest.raises(ValueError, match="subpixel must be True or False, got 'no'"):
+        get_matcher("disk+lightglue", subpixel="no")
+
+
+def test_no_subpixel_flag_is_for_disk_lightglue_only(tmp_path, capsys):
+    code = cli.main(["match", "--data", str(tmp_path), "--seqs", "00", "--matcher", "sift", "--no-subpixel",
+                     "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--no-subpixel applies to disk+lightglue, not sift" in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "matches").exists()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -67,8 +77,8 @@ def test_settings_hold_the_weight_digests(small):
     assert s["disk_weights"] == "disk-depth-save.pth:" + weights.weight_digest("disk+lightglue", "disk-depth-save.pth")
     assert s["lightglue_weights"] == "disk_lightglue.pth:" + weights.weight_digest("disk+lightglue",
                                                                                    "disk_lightglue.pth")
-    assert {k: s[k] for k in ("max_keypoints", "nms_window", "score_threshold", "filter_threshold")} == {
-        "max_keypoints": 128, "nms_window": 5, "score_threshold": 0.0, "filter_threshold": 0.1}
+    assert {k: s[k] for k in ("max_keypoints", "nms_window", "score_threshold", "filter_threshold", "subpixel")} == {
+        "max_keypoints": 128, "nms_window": 5, "score_threshold": 0.0, "filter_threshold": 0.1, "subpixel": True}
     json.dumps(s)  # stored in every match cache
 
 
@@ -142,8 +152,9 @@ def test_blank_image_gives_no_matches(small):
 def test_matches_are_the_references_on_kitti06(shared_data):
     """End to end against the PyTorch pipeline: frames 12 and 13 at 640x192, 512 keypoints; the
     fixture holds the reference's DISK keypoints and LightGlue matches (how it was made:
-    docs/notes/issue-15-lightglue.md). The same coordinate pairs on >= 99 % of its matches."""
-    m = _matcher(max_keypoints=512)
+    docs/notes/issue-15-lightglue.md). The same coordinate pairs on >= 99 % of its matches, with
+    ``subpixel=False`` (the reference's integer keypoints)."""
+    m = _matcher(max_keypoints=512, subpixel=False)
     a, b, _, _ = load_kitti06_pair(shared_data, KITTI06_PAIRS[2], (640, 192))
     ours = m.match(m.detect(a), m.detect(b))
     with np.load(FIXTURES / "lightglue_kitti06_12-13.npz") as fx:
@@ -156,36 +167,58 @@ def test_matches_are_the_references_on_kitti06(shared_data):
 
 
 # ---------------------------------------------------------------------------------------------
-# quality on the real pairs (issue 15 item 4), at 640x192 (the ports' fixtures), default settings
+# quality on the real pairs (issue 15 item 4), default settings (sub-pixel keypoints), at the frames'
+# native 1226x370 and at 640x192 (the ports' fixtures)
+
+NATIVE, SMALL = None, (640, 192)
 
 
-@pytest.fixture(scope="module")
-def quality():
+@pytest.fixture(scope="module", params=[NATIVE, SMALL], ids=["native", "640x192"])
+def quality(request):
     from conftest import SHARED_DATA
 
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real reference data not found at {SHARED_DATA} (set RAUMVO_SHARED_DATA)")
     m = _matcher()
-    out = {}
+    features, out = {}, {}
     for pair in KITTI06_PAIRS:
-        a, b, T_a_b, K = load_kitti06_pair(SHARED_DATA, pair, (640, 192))
-        out[pair[0]] = match_quality(m.match(m.detect(a), m.detect(b)), T_a_b, K)
-    return out
+        a, b, T_a_b, K = load_kitti06_pair(SHARED_DATA, pair, request.param)
+        for name, image in ((pair[1], a), (pair[2], b)):  # each frame detected once
+            if name not in features:
+                features[name] = m.detect(image)
+        out[pair[0]] = match_quality(m.match(features[pair[1]], features[pair[2]]), T_a_b, K)
+    return request.param, out
 
 
 def test_quality_confident_matches_fit_the_true_geometry(quality):
-    for label, q in quality.items():
+    _, by_pair = quality
+    for label, q in by_pair.items():
         assert q["confident"] >= 200, (label, q)
         assert q["inlier_fraction"] >= (0.90 if label.startswith("13-17") else 0.95), (label, q)
 
 
-@pytest.mark.xfail(strict=True, reason="measured 0.064-0.092 deg at 640x192 on the five temporal pairs "
-                   "(docs/notes/issue-15.md); the 0.05 deg target of issue 15 item 4 is not met")
-def test_quality_plain_f2f_rotation_within_005_deg(quality):
-    temporal = {label: q for label, q in quality.items() if "L/R" not in label}
+def test_quality_plain_f2f_rotation_within_005_deg(quality, request):
+    size, by_pair = quality
+    if size == SMALL:
+        request.applymarker(pytest.mark.xfail(
+            strict=True, reason="at 640x192 plain F2F is 0.027-0.071 deg on the five temporal pairs even with "
+                                "sub-pixel keypoints (0.064-0.092 without; docs/notes/issue-15.md): the 0.05 deg "
+                                "target of issue 15 item 4 is met at the native size only"))
+    temporal = {label: q for label, q in by_pair.items() if "L/R" not in label}
     assert len(temporal) == 5
     for label, q in temporal.items():
         assert q["f2f_rotation_error_deg"] <= 0.05, (label, q)
+
+
+def test_subpixel_keypoints_lower_the_rotation_error_on_kitti06(shared_data):
+    """The refinement is what brings F2F's rotation down: on pair 13-14 at 640x192 (the worst pair
+    with integer keypoints) the sub-pixel keypoints' plain F2F is closer to the truth."""
+    a, b, T_a_b, K = load_kitti06_pair(shared_data, KITTI06_PAIRS[3], SMALL)
+    errors = {}
+    for subpixel in (False, True):
+        m = _matcher(subpixel=subpixel)
+        errors[subpixel] = match_quality(m.match(m.detect(a), m.detect(b)), T_a_b, K)["f2f_rotation_error_deg"]
+    assert errors[True] < 0.8 * errors[False], errors
 
 
 # ---------------------------------------------------------------------------------------------

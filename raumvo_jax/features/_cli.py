@@ -25,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="superpoint_v1.pth (needs torch) or its .npz state dict")
     parser.add_argument("--superglue-weights", type=pathlib.Path, default=None,
                         help="superglue_outdoor.pth / superglue_indoor.pth (needs torch) or its .npz state dict")
+    parser.add_argument("--no-subpixel", action="store_true",
+                        help="disk+lightglue: DISK's integer keypoints, as the reference implementation "
+                             "(default: refined to sub-pixel)")
     parser.add_argument("--chunk-pairs", type=int, default=100, help="pairs per resumable chunk (default: 100)")
     parser.add_argument("--overwrite", action="store_true", help="replace a cache made with other settings")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -42,6 +45,10 @@ def run(args: argparse.Namespace) -> int:
         settings["superglue_weights"] = args.superglue_weights
     elif args.superpoint_weights or args.superglue_weights:
         raise ValueError(f"--superpoint-weights/--superglue-weights apply to superpoint+superglue, not {args.matcher}")
+    if args.no_subpixel:
+        if args.matcher != "disk+lightglue":
+            raise ValueError(f"--no-subpixel applies to disk+lightglue, not {args.matcher}")
+        settings["subpixel"] = False
     matcher = get_matcher(args.matcher, **settings)
     for seq in args.seqs:
         path = build_match_cache(args.data, seq, matcher, image_size=tuple(args.image_size), stride=args.stride,

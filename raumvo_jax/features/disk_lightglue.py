@@ -54,6 +54,10 @@ class DiskLightGlueMatcher:
       nms_window: side of DISK's strict-maximum window (kornia's default 5).
       score_threshold: DISK heatmap logits must be strictly above it (kornia's default 0).
       filter_threshold: LightGlue keeps mutual matches with a score above it (its default 0.1).
+      subpixel: refine DISK's integer keypoints by a Newton step on its heatmap
+        (:func:`raumvo_jax.features.disk.subpixel_offsets`) before LightGlue sees them. On by
+        default: F2F's rotation from integer keypoints is limited by the pixel grid. ``False``
+        gives the reference implementation's keypoints and matches exactly (the parity tests).
       disk_weights, lightglue_weights: ``disk-depth-save.pth`` and ``disk_lightglue.pth``
         (``torch.save`` files, read without torch); default: the weight cache, where a missing file
         raises ``WeightsMissing`` naming ``raumvo weights fetch disk+lightglue``.
@@ -65,7 +69,7 @@ class DiskLightGlueMatcher:
     color = True
 
     def __init__(self, *, max_keypoints: int = 1024, nms_window: int = 5, score_threshold: float = 0.0,
-                 filter_threshold: float = 0.1, disk_weights=None, lightglue_weights=None):
+                 filter_threshold: float = 0.1, subpixel: bool = True, disk_weights=None, lightglue_weights=None):
         from raumvo_jax.features.torch_checkpoint import load_torch_checkpoint
 
         if int(max_keypoints) < 1:
@@ -75,6 +79,8 @@ class DiskLightGlueMatcher:
         if not (np.isfinite(score_threshold) and np.isfinite(filter_threshold)):
             raise ValueError(f"{self.name}: score_threshold and filter_threshold must be finite, "
                              f"got {score_threshold} and {filter_threshold}")
+        if not isinstance(subpixel, (bool, np.bool_)):
+            raise ValueError(f"{self.name}: subpixel must be True or False, got {subpixel!r}")
         if not 0.0 <= float(filter_threshold) < 1.0:
             raise ValueError(f"{self.name}: filter_threshold must be in [0, 1), got {filter_threshold}")
         disk_path, disk_digest = _weights(disk_weights, disk.WEIGHTS)
@@ -90,6 +96,7 @@ class DiskLightGlueMatcher:
             "nms_window": int(nms_window),
             "score_threshold": float(score_threshold),
             "filter_threshold": float(filter_threshold),
+            "subpixel": bool(subpixel),
         }
 
     @property
@@ -99,8 +106,8 @@ class DiskLightGlueMatcher:
     def detect(self, image, name: str = "image") -> Features:
         """DISK keypoints (raster order), heatmap scores and unit descriptors of one image.
 
-        image: (H, W, 3) RGB (or grey, RGBA), uint8 or float in [0, 1]. Keypoints are integer
-        pixels (u, v) of ``image``.
+        image: (H, W, 3) RGB (or grey, RGBA), uint8 or float in [0, 1]. Keypoints are pixels
+        (u, v) of ``image``, integers unless ``subpixel``.
         """
         rgb = as_rgb_float(image, name)
         size = (int(rgb.shape[1]), int(rgb.shape[0]))
@@ -112,7 +119,8 @@ class DiskLightGlueMatcher:
             return empty
         s = self._settings
         out = disk.detect_disk(self.disk_variables, rgb, s["max_keypoints"], nms_window=s["nms_window"],
-                               score_threshold=s["score_threshold"], desc_dim=self.descriptor_dim)
+                               score_threshold=s["score_threshold"], desc_dim=self.descriptor_dim,
+                               subpixel=s["subpixel"])
         n = int(np.asarray(out.mask).sum())  # real keypoints come first
         return Features(np.asarray(out.keypoints[:n], np.float32), np.asarray(out.descriptors[:n], np.float32),
                         np.asarray(out.scores[:n], np.float32), size)
