@@ -138,6 +138,30 @@ def test_bad_inputs_are_refused_before_training(full_run, world, config, tmp_pat
         train(elsewhere, world, tmp_path / "run3", progress=False)
 
 
+def test_data_matcher_refuses_another_matchers_caches(world, config, tmp_path):
+    """config data.matcher: the run takes caches of that matcher only, refused in one line before
+    anything is written; the missing-cache message names the matcher to build with."""
+    from raumvo_jax.features import build_match_cache, get_matcher
+    from raumvo_jax.train.loop import open_training_data
+
+    wants_orb = apply_overrides(config, ["loss.rotation=1.0", "data.matcher='orb'",
+                                         f"data.matches='{tmp_path / 'm'}'"])
+    with pytest.raises(TrainingError, match="raumvo match --data .* --seqs 00 --matcher orb'"):
+        open_training_data(wants_orb.data, wants_orb.eval, world, need_matches=True)
+    build_match_cache(world, "00", get_matcher("sift", max_keypoints=100), image_size=(64, 32),
+                      out_dir=tmp_path / "m", progress=False)
+    with pytest.raises(TrainingError) as refused:
+        train(wants_orb, world, tmp_path / "run", progress=False)
+    message = str(refused.value)
+    assert "matcher: cache has 'sift', wanted 'orb'" in message and "data.matcher 'orb'" in message
+    assert "\n" not in message and not (tmp_path / "run").exists()
+    wants_sift = apply_overrides(wants_orb, ["data.matcher='sift'"])
+    _, caches, _ = open_training_data(wants_sift.data, wants_sift.eval, world, need_matches=True)
+    assert caches[0].settings["matcher"] == "sift"
+    with pytest.raises(configs.ConfigError, match="data.matcher: must be one of 'sift'"):
+        apply_overrides(config, ["data.matcher='superglue'"])
+
+
 def test_cli_refuses_unknown_config_keys(world, tmp_path):
     result = subprocess.run([sys.executable, "-m", "raumvo_jax.cli", "train", "--config",
                              os.fspath(REPO / "experiments" / "configs" / "smoke.py"), "--data", os.fspath(world),

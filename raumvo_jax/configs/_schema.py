@@ -66,6 +66,12 @@ def _robust(v):
     return None
 
 
+def _matcher_name(v):
+    from raumvo_jax.features import MATCHER_NAMES
+
+    return None if v in MATCHER_NAMES else f"must be one of {', '.join(map(repr, MATCHER_NAMES))} (or None)"
+
+
 def _non_empty(v):
     return None if v else "must not be empty (None for the default)"
 
@@ -83,6 +89,7 @@ SCHEMA: dict[str, Field] = {
     "data.train_sequences": Field(_STR, optional=True, list_of=True, check=_non_empty),
     "data.test_sequences": Field(_STR, optional=True, list_of=True),
     "data.matches": Field(_STR, optional=True),
+    "data.matcher": Field(_STR, optional=True, check=_matcher_name),
     "data.match_threshold": Field(_FLOAT, check=_unit),
     "data.max_matches": Field(_INT, check=_at_least(1)),
     "data.augment": Field(_BOOL),

@@ -18,6 +18,7 @@ def get_config() -> ConfigDict:
             "train_sequences": ["00", "01", "02", "03", "04", "05", "06", "07", "08"],
             "test_sequences": ["09", "10"],
             "matches": None,                   # None: ROOT/matches (the match cache's default)
+            "matcher": None,                   # None: any matcher's caches; a name: others' are refused
             "match_threshold": 0.9,            # SuperGlue confidence kept for F2F
             "max_matches": 512,                # matches per pair, padded with weight 0
             "augment": True,                   # Monodepth2 colour jitter

@@ -55,7 +55,8 @@ def open_training_data(data_config, eval_config, data_root, *, need_matches: boo
 
     data_config / eval_config: the config's ``data`` and ``eval`` sections. The caches (one
     per training sequence, in order) come from ``data.matches`` (default ``ROOT/matches``);
-    ``need_matches`` makes a missing one an error, else a missing one drops them all.
+    ``need_matches`` makes a missing one an error, else a missing one drops them all. With
+    ``data.matcher`` set, a cache made by another matcher is refused (one line naming the cache).
     """
     from raumvo_jax.data import DataError, open_kitti_sequence, split_names
 
@@ -76,16 +77,22 @@ def open_training_data(data_config, eval_config, data_root, *, need_matches: boo
     if need_matches or os.path.isdir(folder):
         from raumvo_jax.features.cache import load_match_cache
 
+        matcher = data_config.matcher
+        expect = {"matcher": matcher} if matcher else None
+        build = f"raumvo match --data {root} --seqs {{}}" + (f" --matcher {matcher}" if matcher else "")
         caches = []
         for seq in sequences:
             path = os.path.join(folder, f"{seq.name}.npz")
             if not os.path.isfile(path):
                 if need_matches:
                     raise TrainingError(f"{path}: no match cache for sequence {seq.name} (the rotation loss needs "
-                                        f"it; build it with 'raumvo match --data {root} --seqs {seq.name}')")
+                                        f"it; build it with '{build.format(seq.name)}')")
                 caches = None
                 break
-            caches.append(load_match_cache(path))
+            try:
+                caches.append(load_match_cache(path, expect=expect))
+            except ValueError as exc:  # another matcher's cache (config data.matcher), or not a cache
+                raise TrainingError(f"{exc} (config data.matcher {matcher!r})" if matcher else str(exc)) from None
     eval_names = eval_config.sequences or names
     eval_sequences = [s for s in sequences if s.name in eval_names]
     try:
