@@ -15,7 +15,7 @@ rotation is not valid keeps the identity, and is counted) is scored with
 (deg/100 m). No pose network is involved: the numbers to compare them with are the network's in
 docs/notes/issue-7.md (same world, same frames).
 
-    python experiments/f2f_learned_matches.py --world /tmp/test_world --out results.json \\
+    python experiments/f2f_learned_matches.py --world WORLD --out results.json \\
         [--seqs 06 07] [--matchers sift disk+lightglue] [--frames 400]
 
 Writes the JSON after each sequence (a partial run keeps what it finished) and prints a table.
