@@ -71,7 +71,7 @@ def load_kitti06_pair(data, pair, size=None):
 
     import cv2
 
-    from raumvo_jax.data import resize_image
+    from raumvo_jax.data import read_pose_file, resize_image
     from raumvo_jax.geometry import camera
 
     root = pathlib.Path(data) / "kitti_odometry"
@@ -83,19 +83,18 @@ def load_kitti06_pair(data, pair, size=None):
             raise FileNotFoundError(f"{root / 'frames_06' / name}: frame not found")
         images.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
     native = (images[0].shape[1], images[0].shape[0])
-    K = camera.intrinsics_from_kitti_calib(root / "calib" / "06_calib.txt", camera="P0")
+    calib = root / "calib" / "06_calib.txt"
+    K = camera.intrinsics_from_kitti_calib(calib, camera="P0")
     if size is not None:
         images = [resize_image(im, tuple(size)) for im in images]
         K = camera.resize_intrinsics(K, native, tuple(size))
     if frame_b is None:
-        P1 = np.loadtxt(root / "calib" / "06_calib.txt", usecols=range(1, 13), max_rows=2)[1].reshape(3, 4)
+        P1 = camera.read_kitti_calib(calib)["P1"]
         T_a_b = np.eye(4)
         T_a_b[0, 3] = -P1[0, 3] / P1[0, 0]  # P1 = K [I | -b e_x]: b metres to the right
     else:
-        poses = np.loadtxt(root / "poses" / "06.txt").reshape(-1, 3, 4)
-        T_w = np.tile(np.eye(4), (2, 1, 1))
-        T_w[:, :3] = poses[[frame_a, frame_b]]
-        T_a_b = se3.relative(T_w[0], T_w[1])
+        T_w = read_pose_file(root / "poses" / "06.txt")
+        T_a_b = se3.relative(T_w[frame_a], T_w[frame_b])
     return images[0], images[1], np.asarray(T_a_b, np.float64), np.asarray(K, np.float64)
 
 
