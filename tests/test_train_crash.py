@@ -10,8 +10,9 @@ The run: ``train()`` of the smoke config on a tiny synthetic world, 2 epochs of 
 from epoch 1, no per-epoch evaluation (each phase's best checkpoint is its epoch of the lowest
 mean training loss: one of each phase), started by :data:`_RUNNER` in a subprocess. Every
 subprocess shares the session's XLA compilation cache (tests/_jax_cache.py), so only the first
-compiles. Kill points are deterministic through ``RAUMVO_CRASH_AT=<event>:<n>``
-(raumvo_jax/train/crash_points.py): the events of the loop and the checkpoint writer, and three
+compiles. Kill points are deterministic: the runner installs a hook (tests/_crash_hook.py) at the
+loop's named instants (raumvo_jax/train/crash_points.py) that kills at ``<event>:<n>``, its
+first argument after the folders: the events of the loop and the checkpoint writer, and three
 inside orbax's commit, which the runner adds by wrapping orbax's ``async_path.mkdir`` /
 ``rename`` (``orbax_tmp_created``: a ``*.orbax-checkpoint-tmp`` folder made; ``orbax_rename``:
 just before an item or step folder is renamed onto its final name; ``orbax_renamed``: just after).
@@ -54,8 +55,12 @@ _RUNNER = textwrap.dedent('''
     import jax
     jax.config.update("jax_enable_x64", True)  # as tests/conftest.py (the same programs as the other tests)
     jax.config.update("jax_numpy_rank_promotion", "raise")
+    sys.path.insert(0, {tests!r})
+    from _crash_hook import kill_hook
     from orbax.checkpoint._src.path import async_path
-    from raumvo_jax.train.crash_points import crash_point
+    from raumvo_jax.train.crash_points import crash_point, set_hook
+
+    set_hook(kill_hook(sys.argv[3] or None, sys.argv[4] or None))  # kill point <event>:<n>, event trace file
 
     _rename, _mkdir = async_path.rename, async_path.mkdir
 
@@ -73,7 +78,7 @@ _RUNNER = textwrap.dedent('''
     from raumvo_jax import configs
     from raumvo_jax.train.loop import train
     train(configs.load("smoke", {overrides!r}), sys.argv[1], sys.argv[2], progress=False)
-''').format(overrides=OVERRIDES)
+''').format(overrides=OVERRIDES, tests=str(pathlib.Path(__file__).resolve().parent))
 
 # The chain of the default test: each attempt is killed at its point (counted from that
 # attempt's start), the next one restarts the same command; the last runs to the end.
@@ -88,19 +93,17 @@ _CHAIN = [
 ]
 
 
-def _env(**extra) -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RAUMVO_CRASH")}
-    env.update(JAX_PLATFORMS="cpu", JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2", **extra)
-    return env
+def _env() -> dict:
+    return dict(os.environ, JAX_PLATFORMS="cpu", JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2")
 
 
-def _command(world, workdir) -> list[str]:
-    return [sys.executable, "-c", _RUNNER, os.fspath(world), os.fspath(workdir)]
+def _command(world, workdir, at: str = "", trace: str = "") -> list[str]:
+    return [sys.executable, "-c", _RUNNER, os.fspath(world), os.fspath(workdir), at, trace]
 
 
-def _run(world, workdir, **env) -> subprocess.CompletedProcess:
-    return subprocess.run(_command(world, workdir), capture_output=True, text=True, cwd=REPO, env=_env(**env),
-                          timeout=600)
+def _run(world, workdir, at: str = "", trace: str = "") -> subprocess.CompletedProcess:
+    return subprocess.run(_command(world, workdir, at, trace), capture_output=True, text=True, cwd=REPO,
+                          env=_env(), timeout=600)
 
 
 def _finish(world, workdir, attempts: int = 3) -> None:
@@ -166,7 +169,7 @@ def reference(world, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("reference")
     trace = workdir.parent / "reference_events.txt"
     start = time.perf_counter()
-    result = _run(world, workdir, RAUMVO_CRASH_TRACE=os.fspath(trace))
+    result = _run(world, workdir, trace=os.fspath(trace))
     seconds = time.perf_counter() - start
     assert result.returncode == 0, result.stderr[-3000:]
     events = trace.read_text().split()
@@ -179,7 +182,7 @@ def reference(world, tmp_path_factory):
 
 
 def _killed_at(world, workdir, point: str) -> None:
-    result = _run(world, workdir, RAUMVO_CRASH_AT=point)
+    result = _run(world, workdir, at=point)
     assert result.returncode == -signal.SIGKILL, (point, result.returncode, result.stderr[-3000:])
 
 
@@ -316,14 +319,25 @@ def test_truncated_log_keeps_earlier_records_and_drops_a_half_written_line(tmp_p
     assert log.read_text() == '{"step": 1}\n{"step": 2, "lo\n{"step": 3}\n'  # left as it was
 
 
-def test_a_bad_kill_point_setting_is_one_clear_error(monkeypatch):
+def test_a_bad_kill_point_is_one_clear_error():
+    from _crash_hook import parse_point
+
+    assert parse_point("log_line_half:3") == ("log_line_half", 3)
+    for bad in ("step_done", "step_done:0", ":2"):
+        with pytest.raises(ValueError, match=rf"kill point '{bad}': expected <event>:<n>"):
+            parse_point(bad)
+
+
+def test_the_loop_reads_no_crash_setting_from_the_environment(monkeypatch):
+    """The instants do nothing without a hook, whatever the environment says (the old variables included)."""
     from raumvo_jax.train import crash_points
 
-    monkeypatch.setenv(crash_points.ENV_AT, "step_done")
-    crash_points._settings.cache_clear()
+    monkeypatch.setenv("RAUMVO_CRASH_AT", "step_done:1")
+    crash_points.crash_point("step_done")  # returns: no hook, no kill
+    seen = []
+    previous = crash_points.set_hook(lambda event, before_kill: seen.append(event))
     try:
-        with pytest.raises(ValueError, match=r"RAUMVO_CRASH_AT='step_done': expected <event>:<n>"):
-            crash_points.crash_point("step_done")
+        crash_points.crash_point("step_done")
     finally:
-        monkeypatch.delenv(crash_points.ENV_AT)
-        crash_points._settings.cache_clear()
+        crash_points.set_hook(previous)
+    assert seen == ["step_done"] and previous is None

@@ -1,7 +1,8 @@
 """The training loop on a tiny synthetic world: resume, checkpoints, load_model, bad input, devices.
 
 One tiny run folder per test module (smoke config, tiny networks, 64x32 images); the compiled
-steps are shared between the runs of this process (the step cache of raumvo_jax.train.step).
+steps are shared between the runs of this process (jax's cache: the step's config sections are
+static arguments, raumvo_jax.train.step).
 """
 
 import json
@@ -12,6 +13,7 @@ import sys
 import textwrap
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -89,8 +91,9 @@ def test_resumed_run_ends_with_the_same_state(full_run, world, config, tmp_path)
         assert len(a) == len(b)
         for x, y in zip(a, b):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
-    for key in ("epoch", "phase", "plateau", "phase_switch", "loader", "best"):
+    for key in ("epoch", "phase", "phase_switch", "loader", "best"):
         assert full_meta[key] == resumed_meta[key], key
+    assert "plateau" not in full_meta  # the learning-rate plateau is in opt_state (compared above)
     full_log = (workdir / "metrics_steps.jsonl").read_text().splitlines()
     resumed_log = (tmp_path / "metrics_steps.jsonl").read_text().splitlines()
     assert [json.loads(x)["loss"] for x in full_log] == [json.loads(x)["loss"] for x in resumed_log]
@@ -225,54 +228,92 @@ class _Counter(dict):
         return self["num_skipped"]
 
 
-def test_skipped_steps_are_counted_and_left_out_of_the_epoch_means(tmp_path):
-    """Issue 17: a non-finite step's NaN never enters an epoch mean (it froze the plateau rule and the
-    phase switch); too large a share of them stops the run with one line."""
-    from raumvo_jax.train.loop import _epoch_means, _fresh_meta, train_epoch
+def _run_epoch(losses, tmp_path, log_every, name="steps.jsonl"):
+    from raumvo_jax.train.loop import _fresh_meta, train_epoch
     from raumvo_jax.train.step import make_mesh
 
-    steps = _Steps([1.0, float("nan"), 3.0, 4.0])
+    steps = _Steps(losses)
 
     def step_fn(state, batch):
         out, metrics = steps(state, batch)
         return _Counter(out), metrics
 
-    log = tmp_path / "steps.jsonl"
+    log = tmp_path / name
     with open(log, "w") as f:
         _, meta, done, finished = train_epoch(_Counter(step=0, num_skipped=0), step_fn, steps, make_mesh(),
-                                              _fresh_meta(), f, log_every=100)
+                                              _fresh_meta(), f, log_every=log_every)
+    return meta, done, finished, [json.loads(x) for x in log.read_text().splitlines()]
+
+
+def test_skipped_steps_are_counted_and_left_out_of_the_epoch_means(tmp_path, capsys):
+    """Issue 17: a non-finite step's NaN never enters an epoch mean (it froze the plateau rule and the
+    phase switch); too large a share of them stops the run with one line."""
+    from raumvo_jax.train.loop import _epoch_means
+
+    meta, done, finished, records = _run_epoch([1.0, float("nan"), 3.0, 4.0], tmp_path, 100)
     assert (done, finished, meta["epoch_steps"], meta["epoch_skipped"]) == (4, True, 4, 1)
     means = _epoch_means(meta, 0, 0.25)
     assert means["loss"] == pytest.approx((1.0 + 3.0 + 4.0) / 3) and means["photometric"] == pytest.approx(4.0 / 3)
     assert means["skipped"] == 0.0
-    assert [json.loads(x)["step"] for x in log.read_text().splitlines()] == [2]  # the skipped step is logged
+    assert [r["step"] for r in records] == [2]  # the skipped step is logged
+    assert "step 2: non-finite loss or gradient, update skipped (1 so far)" in capsys.readouterr().out
     with pytest.raises(TrainingError, match=r"epoch 3: 1 of 4 steps had a non-finite.*train.max_skipped_fraction"):
         _epoch_means(meta, 3, 0.2)
 
 
+def test_metrics_fetched_every_log_every_steps_give_the_same_sums_counts_and_records(tmp_path, capsys):
+    """The metrics wait on the device and are fetched every ``log_every`` steps (and at the epoch's end):
+    the sums, the skip count, the skipped steps' messages and the records are those of fetching each step."""
+    losses = [1.0, float("nan"), 3.0, 4.0, float("inf"), 6.5, 7.25, 8.0, float("nan"), 10.0, 11.0]
+    one, *_, every = _run_epoch(losses, tmp_path, 1, "one.jsonl")
+    said_one = capsys.readouterr().out
+    for log_every in (3, 4, 20):
+        meta, done, finished, records = _run_epoch(losses, tmp_path, log_every, f"{log_every}.jsonl")
+        assert (done, finished) == (len(losses), True)
+        assert (meta["epoch_steps"], meta["epoch_skipped"]) == (one["epoch_steps"], one["epoch_skipped"]) == (11, 3)
+        drop = lambda d: {k: v for k, v in d.items() if k != "step_s"}  # noqa: E731 (wall clock)
+        assert drop(meta["epoch_sums"]) == drop(one["epoch_sums"])  # bitwise: the same additions in the same order
+        # every skipped step, and every log_every-th
+        wanted = [r for r in every if r["step"] % log_every == 0 or r["skipped"]]
+        assert [drop(r) for r in records] == [drop(r) for r in wanted]
+        assert capsys.readouterr().out == said_one  # "step 5: ... (2 so far)": the count as the state had it
+    assert "step 9: non-finite loss or gradient, update skipped (3 so far)" in said_one
+
+
 def test_plateau_rule_and_phase_switch():
-    from raumvo_jax.train.loop import _fresh_meta, plateau_update, switch_phase
+    from raumvo_jax.train.loop import _fresh_meta, switch_phase
+    from raumvo_jax.train.plateau import plateau_update
 
     state = {"best": None, "bad_epochs": 0}
     for value, bad in ((3.0, 0), (2.0, 0), (2.0, 1), (2.5, 2), (1.0, 0)):
         state = plateau_update(state, value)
         assert state["bad_epochs"] == bad
     assert state["best"] == 1.0
-    plateau = configs.load("smoke", ["train.phase2_mode=plateau", "train.phase2_patience=2",
-                                     "train.phase2_min_epochs=3"]).train
+    config = configs.load("smoke", ["train.phase2_mode=plateau", "train.phase2_patience=2",
+                                    "train.phase2_min_epochs=3"])
+    from raumvo_jax.train.state import TrainState, make_optimizer
+
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ("data",))
+    tx, params, zero = make_optimizer(config.optim), {"w": jnp.ones((2, 3), jnp.float32)}, jnp.zeros((), jnp.int32)
+    opt_state, _ = tx.end_epoch(tx.init(params), 0.1)
+    train_state = TrainState(step=zero, params=params, batch_stats={}, rng=jnp.zeros(2, jnp.uint32), num_skipped=zero,
+                             opt_state=opt_state._replace(bad_epochs=jnp.asarray(3, jnp.int32)), tx=tx)
     meta, switched = _fresh_meta(), False
     photometric = [1.0, 0.9, 0.95, 0.95, 0.95]
     for epoch, value in enumerate(photometric):
-        meta = {**meta, "epoch": epoch, "plateau": {"best": 0.1, "bad_epochs": 3}}
-        meta, switched = switch_phase(meta, value, plateau)
+        meta = {**meta, "epoch": epoch}
+        new_state, meta, switched = switch_phase(train_state, meta, value, config.train, mesh)
         if switched:
             break
+        assert new_state is train_state
     # two epochs without a lower photometric loss after epoch 1, and at least 3 epochs done: after epoch 3
     assert switched and meta["phase"] == 2 and meta["phase_switch"]["switched_at"] == 4
-    assert meta["plateau"] == {"best": None, "bad_epochs": 0}  # the learning-rate rule restarts in phase 2
+    # the learning-rate rule restarts in phase 2 (no lowest mean, no bad epoch), the rate kept
+    assert int(new_state.opt_state.bad_epochs) == 0 and np.isnan(np.asarray(new_state.opt_state.best).view(np.float64))
+    assert float(new_state.opt_state.hyperparams["learning_rate"]) == float(opt_state.hyperparams["learning_rate"])
     at_epoch = configs.load("smoke", ["train.phase2_epoch=2"]).train
-    assert not switch_phase({**_fresh_meta(), "epoch": 0}, 1.0, at_epoch)[1]
-    assert switch_phase({**_fresh_meta(), "epoch": 1}, 1.0, at_epoch)[1]
+    assert not switch_phase(train_state, {**_fresh_meta(), "epoch": 0}, 1.0, at_epoch, mesh)[2]
+    assert switch_phase(train_state, {**_fresh_meta(), "epoch": 1}, 1.0, at_epoch, mesh)[2]
 
 
 _TWO_DEVICES = textwrap.dedent('''

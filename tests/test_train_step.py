@@ -104,6 +104,21 @@ def test_learning_rate_is_state(setup):
     assert float(metrics["learning_rate"]) == pytest.approx(0.5 * config.optim.learning_rate)
 
 
+def test_equal_config_sections_reuse_the_compiled_step(setup):
+    """No cache of ours: the sections are static arguments, and jax's cache finds an equal one (a
+    config loaded again, another section changed); a changed section compiles anew."""
+    from raumvo_jax.train.step import _jitted_train_step
+
+    config, step, batch = setup
+    step(_fresh_state(config), batch)
+    compiled = _jitted_train_step._cache_size()
+    again = configs.load("smoke", ["train.max_epochs=9", "eval.every=3"])
+    make_train_step(again.model, again.loss, again.f2f, 1)(_fresh_state(again), batch)
+    assert _jitted_train_step._cache_size() == compiled
+    other = configs.load("smoke", ["loss.smoothness=0.5"])
+    assert make_train_step(other.model, other.loss, other.f2f, 1).keywords != step.keywords
+
+
 def test_bad_batch_names_the_key(setup):
     config, step, batch = setup
     state = _fresh_state(config)

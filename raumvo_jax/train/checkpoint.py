@@ -11,10 +11,9 @@ A run folder ``RUN/`` holds::
 
 Each checkpoint is an orbax composite of ``state`` (a pytree: ``step``,
 ``params`` and ``batch_stats`` as ``{"depth": ..., "pose": ...}``,
-``opt_state``, ``rng``, ``num_skipped``) and ``meta`` (JSON: ``epoch`` (the
-number of finished epochs), ``phase``, ``loader`` (sampler state),
-``plateau`` (learning-rate schedule state), ``phase_switch``, ``best``
-(best score per kind: t_err, or the mean training loss when the run has no
+``opt_state`` (Adam's and the learning-rate plateau's state), ``rng``,
+``num_skipped``) and ``meta`` (JSON: ``epoch`` (the number of finished epochs),
+``phase``, ``loader`` (sampler state), ``phase_switch``, ``best`` (best score per kind: t_err, or the mean training loss when the run has no
 evaluation), ``metrics`` (the evaluation it was chosen by), ``epoch_sums`` /
 ``epoch_steps`` / ``epoch_skipped`` (the running epoch's sums over its finite
 steps, its steps, its skipped steps)).
@@ -43,6 +42,7 @@ from raumvo_jax._atomic import atomic_write_text
 from raumvo_jax.configs import read_json, to_json
 from raumvo_jax.train.crash_points import crash_point
 from raumvo_jax.train.distributed import host_value
+from raumvo_jax.train.plateau import legacy_opt_state
 from raumvo_jax.train.state import TrainState
 
 __all__ = ["CHECKPOINT_KINDS", "state_to_tree", "tree_to_state", "save_checkpoint", "restore_checkpoint",
@@ -127,16 +127,24 @@ def discard_after(run_dir, step: int) -> list[str]:
 def restore_checkpoint(run_dir, kind: str, template: TrainState):
     """``(state, meta)`` of checkpoint ``kind``; ``template`` gives the tree structure, shapes and ``tx``.
 
-    The template may be abstract (``jax.eval_shape`` of :func:`create_train_state`).
+    The template may be abstract (``jax.eval_shape`` of :func:`create_train_state`). A checkpoint
+    saved before the learning-rate plateau lived in ``opt_state`` (its ``meta["plateau"]``) is
+    restored into today's layout (:func:`raumvo_jax.train.plateau.legacy_opt_state`).
     """
     step = latest_step(run_dir, kind)
     if step is None:
         raise FileNotFoundError(f"{os.fspath(run_dir)}: no '{kind}' checkpoint in checkpoints/{kind}")
-    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state_to_tree(template))
     with _manager(run_dir, kind) as manager:
-        restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                                 meta=ocp.args.JsonRestore()))
-    return tree_to_state(restored["state"], template), dict(restored["meta"])
+        meta = dict(manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
+        legacy = "plateau" in meta  # Adam's state alone as opt_state
+        target = template.replace(opt_state=template.opt_state.inner) if legacy else template
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state_to_tree(target))
+        restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+    state = tree_to_state(restored["state"], target)
+    if legacy:
+        opt_state, meta = legacy_opt_state(state.opt_state, meta)
+        state = state.replace(opt_state=opt_state)
+    return state.replace(tx=template.tx), meta
 
 
 def write_run_config(run_dir, config) -> None:

@@ -1,61 +1,38 @@
-"""Named instants of a training run where a test can kill it (tests/test_train_crash.py).
+"""Named instants of a training run where a test can act, e.g. kill it (tests/test_train_crash.py).
 
 The loop and the checkpoint writer call :func:`crash_point` with an event name at the instants
 where a kill is most likely to leave something half done (a step taken but not logged, a log
 line half written, a checkpoint being written or just committed, a best checkpoint saved before
-``latest``, ...). Two environment variables, read here only, make those instants usable by a test:
-
-- ``RAUMVO_CRASH_AT=<event>:<n>``: the process kills itself with SIGKILL (no cleanup, no
-  ``finally``, no flush: as ``kill -9`` or a power cut) at the ``n``-th occurrence (from 1) of
-  ``event`` in this process;
-- ``RAUMVO_CRASH_TRACE=<file>``: each occurrence's event name is appended to ``file``, one a line
-  (how the test lists every instant of an uninterrupted run).
-
-Neither is set in a normal run: :func:`crash_point` then returns at once.
+``latest``, ...). A normal run has no hook: :func:`crash_point` then returns at once. A test
+harness installs one with :func:`set_hook` (the crash test's runner kills its process with
+SIGKILL at the ``n``-th occurrence of an event, or lists every event of a run).
 """
 
 from __future__ import annotations
 
-import functools
-import os
-import signal
 from typing import Callable
 
-__all__ = ["ENV_AT", "ENV_TRACE", "crash_point"]
+__all__ = ["Hook", "crash_point", "set_hook"]
 
-ENV_AT = "RAUMVO_CRASH_AT"
-ENV_TRACE = "RAUMVO_CRASH_TRACE"
+Hook = Callable[[str, "Callable[[], None] | None"], None]
+"""``hook(event, before_kill)``: called at each instant; ``before_kill`` (or None) is what the
+caller would have half done at that instant (e.g. write half of a log line): a hook that kills
+the process calls it first."""
 
-_counts: dict[str, int] = {}
+_hook: Hook | None = None
 
 
-@functools.cache
-def _settings() -> tuple[tuple[str, int] | None, str | None]:
-    """``((event, n) or None, trace file or None)`` from the environment (read once per process)."""
-    at = os.environ.get(ENV_AT) or None
-    target = None
-    if at is not None:
-        event, _, n = at.rpartition(":")
-        if not event or not n.isdigit() or int(n) < 1:
-            raise ValueError(f"environment variable {ENV_AT}={at!r}: expected <event>:<n> with n >= 1")
-        target = (event, int(n))
-    return target, os.environ.get(ENV_TRACE) or None
+def set_hook(hook: Hook | None) -> Hook | None:
+    """Install ``hook`` (None: none) for every later :func:`crash_point` of this process; returns the previous one."""
+    global _hook
+    previous, _hook = _hook, hook
+    return previous
 
 
 def crash_point(event: str, before_kill: Callable[[], None] | None = None) -> None:
-    """Count an occurrence of ``event``; SIGKILL this process if it is the one ``RAUMVO_CRASH_AT`` names.
+    """Tell the installed hook (if any) that the run is at the instant ``event``.
 
-    ``before_kill`` runs just before the kill (and only then): how a caller simulates a kill in
-    the middle of an operation, e.g. after half of a log line reached the file.
+    ``before_kill``: what a kill at this instant leaves half done (see :data:`Hook`).
     """
-    target, trace = _settings()
-    if target is None and trace is None:
-        return
-    _counts[event] = n = _counts.get(event, 0) + 1
-    if trace is not None:
-        with open(trace, "a") as f:
-            f.write(event + "\n")
-    if target == (event, n):
-        if before_kill is not None:
-            before_kill()
-        os.kill(os.getpid(), signal.SIGKILL)
+    if _hook is not None:
+        _hook(event, before_kill)

@@ -3,11 +3,13 @@
 Per epoch (``train.samples_per_epoch`` triplets drawn with replacement), in named steps:
 
 - :func:`train_epoch`: the jitted step of the current phase over the loader's batches
-  (data-parallel over the devices); the epoch means of every metric over the steps whose
-  loss and gradients were finite (a skipped step is counted, not averaged; more than
-  ``train.max_skipped_fraction`` of them in an epoch stops the run with a TrainingError);
+  (data-parallel over the devices; the metrics fetched every ``train.log_every`` steps);
+  the epoch means of every metric over the steps whose loss and gradients were finite (a
+  skipped step is counted, not averaged; more than ``train.max_skipped_fraction`` of them
+  in an epoch stops the run with a TrainingError);
 - :func:`adjust_learning_rate`: halve after ``optim.plateau_patience`` epochs without a
-  lower mean loss (:func:`plateau_update`);
+  lower mean loss (the optimizer's rule, :mod:`raumvo_jax.train.plateau`, whose state is in
+  ``opt_state``);
 - :func:`evaluate_epoch`: the caller's ``evaluate(model, phase) -> dict`` (odometry on the
   training sequences; ``raumvo_jax._epoch_eval`` builds it), every ``eval.every`` epochs;
 - :func:`save_best`: checkpoints ``latest`` always, the best of each phase as
@@ -15,8 +17,8 @@ Per epoch (``train.samples_per_epoch`` triplets drawn with replacement), in name
 - :func:`switch_phase`: ``train.phase2_mode`` "epoch" (at ``phase2_epoch``) or "plateau"
   (of the photometric loss, after ``phase2_min_epochs``).
 
-Resume: ``RUN/checkpoints/latest`` holds the state, the loader position, the
-plateau and phase-switch states and the partial sums of the running epoch,
+Resume: ``RUN/checkpoints/latest`` holds the state (the learning-rate plateau's in
+``opt_state``), the loader position, the phase-switch state and the partial sums of the running epoch,
 so a run stopped after any checkpoint and started again with the same
 config ends with the same parameters as a run never stopped.
 """
@@ -38,11 +40,12 @@ from raumvo_jax.train import distributed
 from raumvo_jax.train.checkpoint import (discard_after, latest_step, restore_checkpoint, save_checkpoint,
                                          write_run_config)
 from raumvo_jax.train.crash_points import crash_point
-from raumvo_jax.train.state import create_train_state, learning_rate, set_learning_rate
+from raumvo_jax.train.plateau import plateau_update
+from raumvo_jax.train.state import create_train_state, learning_rate
 from raumvo_jax.train.step import make_mesh, make_train_step, replicate, shard_batch
 
-__all__ = ["train", "TrainingError", "open_training_data", "train_epoch", "plateau_update", "adjust_learning_rate",
-           "evaluate_epoch", "save_best", "switch_phase", "plot_run"]
+__all__ = ["train", "TrainingError", "open_training_data", "train_epoch", "adjust_learning_rate", "evaluate_epoch",
+           "save_best", "switch_phase", "plot_run"]
 
 
 class TrainingError(ValueError):
@@ -173,14 +176,9 @@ def _append_record(log, record: dict) -> None:
     crash_point("log_line_written")
 
 
-def _scalars(metrics) -> dict:
-    return {k: float(v) for k, v in distributed.host_value(metrics).items()}
-
-
 def _fresh_meta() -> dict:
     """The loop's checkpointed bookkeeping at the start of a run (JSON; see checkpoint.py)."""
-    return {"epoch": 0, "phase": 1, "plateau": {"best": None, "bad_epochs": 0},
-            "phase_switch": {"best": None, "bad_epochs": 0, "switched_at": None},
+    return {"epoch": 0, "phase": 1, "phase_switch": {"best": None, "bad_epochs": 0, "switched_at": None},
             "best": {"simple_mono_vo": None, "raumvo": None}, "epoch_sums": {}, "epoch_steps": 0,
             "epoch_skipped": 0}
 
@@ -214,48 +212,67 @@ def train_epoch(state, step_fn, loader, mesh, meta: dict, steps_log, *, log_ever
                 max_steps: int | None = None):
     """The rest of the running epoch: ``(state, meta, steps done here, finished)``.
 
-    Continues from ``meta["epoch_steps"]`` (the loader holds the same position), adding
-    each finite step's metrics to ``meta["epoch_sums"]`` and counting skipped (non-finite)
-    steps in ``meta["epoch_skipped"]``; logs every ``log_every``-th step and every skipped
-    one to ``steps_log``. ``max_steps`` ends the call after that many steps (``finished``
-    is then False unless the epoch ended too).
+    Continues from ``meta["epoch_steps"]`` (the loader holds the same position). The steps'
+    metrics stay on the device, queued, and are fetched at every step that is a multiple of
+    ``log_every``, at the epoch's end and at ``max_steps`` (so the host does not wait for each
+    step: jax dispatches the next one meanwhile); then :func:`_account_steps` adds them in step
+    order. ``max_steps`` ends the call after that many steps (``finished`` is then False unless
+    the epoch ended too).
     """
     from tqdm import tqdm
 
-    epoch, phase = meta["epoch"], meta["phase"]
     meta = {**meta, "epoch_sums": dict(meta["epoch_sums"])}
-    sums = meta["epoch_sums"]
-    done = 0
-    bar = tqdm(total=len(loader), initial=meta["epoch_steps"], desc=f"epoch {epoch} phase {phase}",
+    step, num_skipped = (int(x) for x in distributed.host_value((state.step, state.num_skipped)))
+    start, queued, done = meta["epoch_steps"], [], 0
+    bar = tqdm(total=len(loader), initial=start, desc=f"epoch {meta['epoch']} phase {meta['phase']}",
                disable=not progress, dynamic_ncols=True)
     try:
         t_last = time.perf_counter()
         for batch in loader.epoch():
             state, metrics = step_fn(state, shard_batch(batch, mesh))
-            scalars = _scalars(metrics)
-            now = time.perf_counter()
-            scalars["step_s"] = now - t_last
-            t_last = now
-            meta["epoch_steps"] += 1
-            step = int(distributed.host_value(state.step))
-            crash_point("step_done")
-            if scalars["skipped"]:
-                meta["epoch_skipped"] += 1
-                print(f"step {step}: non-finite loss or gradient, update skipped "
-                      f"({int(distributed.host_value(state.num_skipped))} so far)", flush=True)
-            else:
-                for k, v in scalars.items():
-                    sums[k] = sums.get(k, 0.0) + v
-            if step % log_every == 0 or scalars["skipped"]:
-                _append_record(steps_log, {"step": step, "epoch": epoch, "phase": phase, **scalars})
-            bar.set_postfix(loss=f"{scalars['loss']:.4f}", s_step=f"{scalars['step_s']:.2f}")
-            bar.update(1)
+            queued.append(metrics)
             done += 1
-            if max_steps is not None and done >= max_steps:
+            crash_point("step_done")
+            stop = max_steps is not None and done >= max_steps
+            if (step + done) % log_every == 0 or stop or start + done >= len(loader):
+                fetched = distributed.host_value(queued)
+                now = time.perf_counter()
+                step_s, t_last, queued = (now - t_last) / len(fetched), now, []
+                num_skipped = _account_steps(meta, fetched, step + done - len(fetched), num_skipped, step_s,
+                                             steps_log, log_every)
+                bar.set_postfix(loss=f"{float(fetched[-1]['loss']):.4f}", s_step=f"{step_s:.2f}")
+                bar.update(len(fetched))
+            if stop:
                 break
     finally:
         bar.close()
     return state, meta, done, meta["epoch_steps"] >= len(loader)
+
+
+def _account_steps(meta: dict, fetched: list, first: int, num_skipped: int, step_s: float, steps_log,
+                   log_every: int) -> int:
+    """Book the fetched metrics of steps ``first + 1 ...`` into ``meta``; returns the skipped count so far.
+
+    Each finite step's metrics (and ``step_s``, the queue's mean wall time per step) are added to
+    ``meta["epoch_sums"]``; a skipped (non-finite) step is counted in ``meta["epoch_skipped"]``
+    and said on stdout; every ``log_every``-th step and every skipped one is logged to ``steps_log``.
+    """
+    epoch, phase, sums = meta["epoch"], meta["phase"], meta["epoch_sums"]
+    for offset, metrics in enumerate(fetched, 1):
+        step = first + offset
+        scalars = {k: float(v) for k, v in metrics.items()}
+        scalars["step_s"] = step_s
+        meta["epoch_steps"] += 1
+        if scalars["skipped"]:
+            meta["epoch_skipped"] += 1
+            num_skipped += 1
+            print(f"step {step}: non-finite loss or gradient, update skipped ({num_skipped} so far)", flush=True)
+        else:
+            for k, v in scalars.items():
+                sums[k] = sums.get(k, 0.0) + v
+        if step % log_every == 0 or scalars["skipped"]:
+            _append_record(steps_log, {"step": step, "epoch": epoch, "phase": phase, **scalars})
+    return num_skipped
 
 
 def _epoch_means(meta: dict, epoch: int, max_skipped_fraction: float) -> dict:
@@ -270,27 +287,12 @@ def _epoch_means(meta: dict, epoch: int, max_skipped_fraction: float) -> dict:
 
 
 # ----------------------------------------------------------------------------- per-epoch rules
-def plateau_update(plateau: dict, value: float) -> dict:
-    """``{"best", "bad_epochs"}`` after an epoch whose mean is ``value``: a lower mean resets the count.
-
-    The paper's rule, judged once per epoch on the epoch's mean (the learning rate halves and
-    phase 2 starts after ``patience`` such epochs: :func:`adjust_learning_rate`, :func:`switch_phase`).
-    """
-    if plateau["best"] is None or value < plateau["best"]:
-        return {**plateau, "best": value, "bad_epochs": 0}
-    return {**plateau, "bad_epochs": plateau["bad_epochs"] + 1}
-
-
-def adjust_learning_rate(state, meta: dict, mean_loss: float, optim_config, mesh):
-    """``(state, meta, halved)``: the learning rate times ``optim.plateau_factor`` after
-    ``optim.plateau_patience`` epochs without a lower mean loss."""
-    plateau = plateau_update(meta["plateau"], mean_loss)
-    halved = plateau["bad_epochs"] >= optim_config.plateau_patience
-    if halved:
-        state = set_learning_rate(state, learning_rate(state) * optim_config.plateau_factor)
-        state = replicate(state, mesh)  # the new learning rate onto every device
-        plateau = {**plateau, "bad_epochs": 0}
-    return state, {**meta, "plateau": plateau}, halved
+def adjust_learning_rate(state, mean_loss: float, mesh):
+    """``(state, halved)``: the learning rate times ``optim.plateau_factor`` after ``optim.plateau_patience``
+    epochs without a lower mean loss (the rule and its state live in the optimizer:
+    :meth:`raumvo_jax.train.plateau.PlateauAdam.end_epoch`; only its scalars move)."""
+    opt_state, halved = state.tx.end_epoch(state.opt_state, mean_loss, put=lambda x: replicate(x, mesh))
+    return state.replace(opt_state=opt_state), halved
 
 
 def evaluate_epoch(config, state, phase: int, evaluate: Callable | None):
@@ -325,8 +327,8 @@ def save_best(workdir, state, meta: dict, loader, phase: int, score, evaluation:
     return True
 
 
-def switch_phase(meta: dict, mean_photometric: float, train_config) -> tuple[dict, bool]:
-    """``(meta, switched)`` after a phase-1 epoch: phase 2 at ``train.phase2_epoch`` ("epoch" mode)
+def switch_phase(state, meta: dict, mean_photometric: float, train_config, mesh):
+    """``(state, meta, switched)`` after a phase-1 epoch: phase 2 at ``train.phase2_epoch`` ("epoch" mode)
     or after ``phase2_patience`` epochs without a lower photometric loss, not before
     ``phase2_min_epochs`` ("plateau" mode). The learning-rate plateau restarts (the loss gains terms)."""
     epoch = meta["epoch"]
@@ -337,12 +339,81 @@ def switch_phase(meta: dict, mean_photometric: float, train_config) -> tuple[dic
         go = (meta["phase_switch"]["bad_epochs"] >= train_config.phase2_patience
               and epoch + 1 >= train_config.phase2_min_epochs)
     if go:
-        meta = {**meta, "phase": 2, "phase_switch": {**meta["phase_switch"], "switched_at": epoch + 1},
-                "plateau": {"best": None, "bad_epochs": 0}}
-    return meta, go
+        meta = {**meta, "phase": 2, "phase_switch": {**meta["phase_switch"], "switched_at": epoch + 1}}
+        state = state.replace(opt_state=state.tx.restart(state.opt_state, put=lambda x: replicate(x, mesh)))
+    return state, meta, go
+
+
+def _judge_epoch(config, workdir, state, meta: dict, loader, means: dict, evaluate: Callable | None) -> dict:
+    """The epoch record's ``eval_network`` / ``eval`` / ``best`` entries: evaluate (every ``eval.every``
+    epochs and after the last) and save the phase's best checkpoint (:func:`save_best`)."""
+    epoch, phase = meta["epoch"], meta["phase"]
+    if evaluate is None:
+        evaluation, score = {}, means["loss"]
+    elif (epoch + 1) % config.eval.every == 0 or epoch + 1 == config.train.max_epochs:
+        evaluation, score = evaluate_epoch(config, state, phase, evaluate)
+    else:
+        return {}
+    entries = {}
+    if "network" in evaluation:
+        entries["eval_network"] = evaluation.pop("network")
+    if evaluation:
+        entries["eval"] = evaluation
+    if save_best(workdir, state, meta, loader, phase, score, evaluation):
+        entries["best"] = "simple_mono_vo" if phase == 1 else "raumvo"
+    return entries
+
+
+def _end_epoch(config, workdir, state, meta: dict, loader, mesh, evaluate, epochs_log, progress: bool):
+    """``(state, meta)`` after a finished epoch: its record, the learning-rate rule, the evaluation and
+    best checkpoint, the phase switch, then ``latest`` (the next epoch's start)."""
+    epoch, phase = meta["epoch"], meta["phase"]
+    means = _epoch_means(meta, epoch, config.train.max_skipped_fraction)
+    record = {"epoch": epoch, "phase": phase, "step": int(distributed.host_value(state.step)),
+              "learning_rate": learning_rate(state), **{f"train_{k}": v for k, v in means.items()},
+              "skipped_steps": meta["epoch_skipped"]}
+    state, halved = adjust_learning_rate(state, means["loss"], mesh)
+    if halved:
+        record["learning_rate_halved"] = True
+    record.update(_judge_epoch(config, workdir, state, meta, loader, means, evaluate))
+    if phase == 1:
+        state, meta, switched = switch_phase(state, meta, means["photometric"], config.train, mesh)
+        if switched:
+            record["phase_switch"] = True
+            crash_point("phase_switch")
+    _append_record(epochs_log, record)
+    crash_point("epoch_record_written")
+    if progress:
+        ev = record.get("eval", {})
+        print(f"epoch {epoch} phase {phase}: loss {means['loss']:.4f} photometric {means['photometric']:.4f} "
+              f"t_err {ev.get('t_err')} r_err {ev.get('r_err')} lr {record['learning_rate']:.2e}", flush=True)
+    meta = {**meta, "epoch": epoch + 1, "epoch_sums": {}, "epoch_steps": 0, "epoch_skipped": 0}
+    save_checkpoint(workdir, "latest", state, {**meta, "loader": loader.state_dict()})
+    return state, meta
 
 
 # ----------------------------------------------------------------------------- the driver
+def _open_workdir(workdir: pathlib.Path, config, overwrite: bool, primary: bool) -> bool:
+    """:func:`_prepare_workdir` on the primary (one writer of config.json and the logs), the others
+    waiting for it; True when there is a ``latest`` checkpoint to resume from."""
+    if primary:
+        resume = _prepare_workdir(workdir, config, overwrite)
+    distributed.barrier("raumvo_prepare_workdir")
+    return resume if primary else latest_step(workdir, "latest") is not None
+
+
+def _make_loader(config, sequences, caches):
+    """This process's :class:`raumvo_jax.data.TripletLoader` of the training sequences (``data``, ``train``)."""
+    from raumvo_jax.data import TripletLoader
+
+    return TripletLoader(sequences, batch_size=distributed.process_batch_size(config.train.batch_size),
+                         image_size=tuple(config.data.image_size),
+                         samples_per_epoch=distributed.process_batch_size(config.train.samples_per_epoch),
+                         seed=distributed.process_seed(config.seed), augment=config.data.augment,
+                         flip=config.data.flip, matches=caches, max_matches=config.data.max_matches,
+                         confidence_threshold=config.data.match_threshold, num_workers=config.train.num_workers)
+
+
 def train(config, data_root, workdir, *, evaluate: Callable | None = None, data=None, overwrite: bool = False,
           stop_after_steps: int | None = None, progress: bool = True, devices=None) -> dict:
     """Train (or resume) a run; returns a summary dict (epochs, steps, best scores, skipped updates).
@@ -357,88 +428,39 @@ def train(config, data_root, workdir, *, evaluate: Callable | None = None, data=
     already. ``stop_after_steps`` ends this call after that many steps of this call (after
     saving ``latest``), as a run killed right after a checkpoint: for resume tests.
     """
-    from raumvo_jax.data import TripletLoader
-
     config = configs.validate(config, "config")
     workdir = pathlib.Path(workdir)
     if data is None:
         data = open_training_data(config.data, config.eval, data_root, need_matches=config.loss.rotation != 0.0)
-    sequences, caches, _ = data
     mesh = make_mesh(devices)
     if config.train.batch_size % mesh.devices.size:
         raise TrainingError(f"config train.batch_size {config.train.batch_size} does not divide over "
                             f"{mesh.devices.size} devices")
     primary = distributed.is_primary()
-    if primary:  # one writer of config.json and the logs; the other processes wait for it
-        resume = _prepare_workdir(workdir, config, overwrite)
-    distributed.barrier("raumvo_prepare_workdir")
-    if not primary:
-        resume = latest_step(workdir, "latest") is not None
+    resume = _open_workdir(workdir, config, overwrite, primary)
     progress = progress and primary
-
-    loader = TripletLoader(sequences, batch_size=distributed.process_batch_size(config.train.batch_size),
-                           image_size=tuple(config.data.image_size),
-                           samples_per_epoch=distributed.process_batch_size(config.train.samples_per_epoch),
-                           seed=distributed.process_seed(config.seed), augment=config.data.augment,
-                           flip=config.data.flip, matches=caches, max_matches=config.data.max_matches,
-                           confidence_threshold=config.data.match_threshold, num_workers=config.train.num_workers)
-    steps_log = epochs_log = None
+    loader, logs = _make_loader(config, data[0], data[1]), []
     try:
         state, meta = _initial_state(config, workdir, resume, loader, primary)
         state = replicate(state, mesh)
-        steps_log = open(workdir / "metrics_steps.jsonl" if primary else os.devnull, "a")
-        epochs_log = open(workdir / "metrics_epochs.jsonl" if primary else os.devnull, "a")
-        step_fns, budget = {}, stop_after_steps
+        logs = [open(workdir / name if primary else os.devnull, "a")
+                for name in ("metrics_steps.jsonl", "metrics_epochs.jsonl")]
+        budget = stop_after_steps
         while meta["epoch"] < config.train.max_epochs:
-            epoch, phase = meta["epoch"], meta["phase"]
-            if phase not in step_fns:
-                step_fns[phase] = make_train_step(config.model, config.loss, config.f2f, phase)
-            state, meta, done, finished = train_epoch(state, step_fns[phase], loader, mesh, meta, steps_log,
+            step_fn = make_train_step(config.model, config.loss, config.f2f, meta["phase"])
+            state, meta, done, finished = train_epoch(state, step_fn, loader, mesh, meta, logs[0],
                                                       log_every=config.train.log_every, progress=progress,
                                                       max_steps=budget)
             if not finished:  # stopped mid-epoch (stop_after_steps)
                 save_checkpoint(workdir, "latest", state, {**meta, "loader": loader.state_dict()})
                 break
-            means = _epoch_means(meta, epoch, config.train.max_skipped_fraction)
-            record = {"epoch": epoch, "phase": phase, "step": int(distributed.host_value(state.step)),
-                      "learning_rate": learning_rate(state), **{f"train_{k}": v for k, v in means.items()},
-                      "skipped_steps": meta["epoch_skipped"]}
-            state, meta, halved = adjust_learning_rate(state, meta, means["loss"], config.optim, mesh)
-            if halved:
-                record["learning_rate_halved"] = True
-            if evaluate is None:
-                if save_best(workdir, state, meta, loader, phase, means["loss"], {}):
-                    record["best"] = "simple_mono_vo" if phase == 1 else "raumvo"
-            elif (epoch + 1) % config.eval.every == 0 or epoch + 1 == config.train.max_epochs:
-                evaluation, score = evaluate_epoch(config, state, phase, evaluate)
-                if "network" in evaluation:
-                    record["eval_network"] = evaluation.pop("network")
-                if evaluation:
-                    record["eval"] = evaluation
-                if save_best(workdir, state, meta, loader, phase, score, evaluation):
-                    record["best"] = "simple_mono_vo" if phase == 1 else "raumvo"
-            if phase == 1:
-                meta, switched = switch_phase(meta, means["photometric"], config.train)
-                if switched:
-                    record["phase_switch"] = True
-                    crash_point("phase_switch")
-            _append_record(epochs_log, record)
-            crash_point("epoch_record_written")
-            if progress:
-                ev = record.get("eval", {})
-                print(f"epoch {epoch} phase {phase}: loss {means['loss']:.4f} photometric {means['photometric']:.4f} "
-                      f"t_err {ev.get('t_err')} r_err {ev.get('r_err')} lr {record['learning_rate']:.2e}", flush=True)
-            meta = {**meta, "epoch": epoch + 1, "epoch_sums": {}, "epoch_steps": 0, "epoch_skipped": 0}
-            save_checkpoint(workdir, "latest", state, {**meta, "loader": loader.state_dict()})
-            meta["loader"] = loader.state_dict()
-            if budget is not None:
-                budget -= done
-                if budget <= 0:
-                    break
+            state, meta = _end_epoch(config, workdir, state, meta, loader, mesh, evaluate, logs[1], progress)
+            budget = None if budget is None else budget - done
+            if budget is not None and budget <= 0:
+                break
     finally:
-        for log in (steps_log, epochs_log):
-            if log is not None:
-                log.close()
+        for log in logs:
+            log.close()
         loader.close()
     return {"epoch": meta["epoch"], "step": int(distributed.host_value(state.step)), "phase": meta["phase"],
             "best": meta["best"], "num_skipped": int(distributed.host_value(state.num_skipped)),

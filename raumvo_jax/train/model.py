@@ -11,6 +11,7 @@ phase-2 checkpoint; at inference F2F replaces its rotations),
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import pathlib
 from typing import Any
@@ -18,9 +19,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from ml_collections import FrozenConfigDict
 
 from raumvo_jax._errors import UserError
-from raumvo_jax.configs import to_json
 from raumvo_jax.nets import disparity_to_depth
 from raumvo_jax.train.checkpoint import CHECKPOINT_KINDS, latest_step, read_run_config, restore_checkpoint
 from raumvo_jax.train.state import abstract_train_state, make_models
@@ -63,39 +64,32 @@ class Model:
         return self._depth_fn(self.variables["depth"], jnp.asarray(images, jnp.float32))
 
 
-_FN_CACHE: dict = {}
-
-
-def _predict_functions(model_config):
-    key = to_json(model_config)
-    if key not in _FN_CACHE:
-        _FN_CACHE[key] = _make_predict_functions(model_config)
-    return _FN_CACHE[key]
-
-
-def _make_predict_functions(model_config):
+def _networks(model_config):
     # a run trained with conv_backend="onednn" loads where oneDNN is not installed
-    depth_net, pose_net = make_models(model_config, xla_convolutions=True)
-    min_depth, max_depth = model_config.min_depth, model_config.max_depth
+    return make_models(model_config, xla_convolutions=True)
 
-    @jax.jit
-    def pose_fn(variables, a, b):
-        return pose_net.apply(variables, a, b, train=False)
 
-    @jax.jit
-    def depth_fn(variables, images):
-        return disparity_to_depth(depth_net.apply(variables, images, train=False), min_depth, max_depth)
+@functools.partial(jax.jit, static_argnames="model_config")
+def _pose_fn(variables, a, b, *, model_config):
+    return _networks(model_config)[1].apply(variables, a, b, train=False)
 
-    return pose_fn, depth_fn
+
+@functools.partial(jax.jit, static_argnames="model_config")
+def _depth_fn(variables, images, *, model_config):
+    disparity = _networks(model_config)[0].apply(variables, images, train=False)
+    return disparity_to_depth(disparity, model_config.min_depth, model_config.max_depth)
 
 
 def model_from_state(config, params: dict, batch_stats: dict, which: str = "latest", meta=None) -> Model:
     """A :class:`Model` of a run's config and the two networks' variables.
 
     The networks follow ``config.model``, the input size ``config.data.image_size`` (W, H);
-    the jitted functions are shared by every model of the same ``model`` section.
+    the jitted functions (the section frozen as their static argument) are shared by every
+    model of an equal ``model`` section.
     """
-    pose_fn, depth_fn = _predict_functions(config.model)
+    model_config = FrozenConfigDict(config.model)
+    pose_fn = functools.partial(_pose_fn, model_config=model_config)
+    depth_fn = functools.partial(_depth_fn, model_config=model_config)
     variables = {k: {"params": params[k], "batch_stats": batch_stats[k]} for k in ("depth", "pose")}
     return Model(config=config, image_size=tuple(config.data.image_size), variables=variables,
                  which=which, meta=dict(meta or {}), _pose_fn=pose_fn, _depth_fn=depth_fn)

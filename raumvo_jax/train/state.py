@@ -1,10 +1,11 @@
 """Train state of both networks (the flax imagenet example's ``create_train_state``).
 
 ``TrainState`` is a pytree: ``step`` (int32), ``params`` and ``batch_stats``
-(dicts ``{"depth": ..., "pose": ...}``), ``opt_state`` (optax Adam wrapped in
-``inject_hyperparams``, so the learning rate lives in the state and is
-checkpointed with it), ``rng`` (a uint32 PRNG key array), ``num_skipped``
-(updates skipped for a non-finite loss or gradient). ``tx`` is static.
+(dicts ``{"depth": ..., "pose": ...}``), ``opt_state``
+(:class:`raumvo_jax.train.plateau.PlateauState`: Adam wrapped in ``inject_hyperparams``,
+so the learning rate lives in the state, and the learning-rate plateau's state, all
+checkpointed with it), ``rng`` (a uint32 PRNG key array), ``num_skipped`` (updates
+skipped for a non-finite loss or gradient). ``tx`` is static.
 """
 
 from __future__ import annotations
@@ -15,10 +16,10 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from raumvo_jax.nets import DepthNet, PoseNet
 from raumvo_jax.nets.pose import POSE_OUTPUT_SCALE
+from raumvo_jax.train.plateau import PlateauAdam
 
 __all__ = ["TrainState", "create_train_state", "abstract_train_state", "make_models", "make_optimizer", "set_learning_rate",
            "learning_rate", "compute_dtype", "conv_backend"]
@@ -31,7 +32,7 @@ class TrainState(flax.struct.PyTreeNode):
     opt_state: Any
     rng: jax.Array
     num_skipped: jax.Array
-    tx: optax.GradientTransformation = flax.struct.field(pytree_node=False)
+    tx: PlateauAdam = flax.struct.field(pytree_node=False)
 
 
 def compute_dtype(model_config: dict):
@@ -89,20 +90,15 @@ def make_models(model_config: dict, *, xla_convolutions: bool = False):
                     rotation_scale=float(model_config.get("pose_rotation_scale", POSE_OUTPUT_SCALE))))
 
 
-_OPTIMIZERS: dict = {}
+def make_optimizer(optim_config) -> PlateauAdam:
+    """Adam with the learning rate a value of its state, and the learning-rate plateau rule.
 
-
-def make_optimizer(optim_config) -> optax.GradientTransformation:
-    """Adam with the learning rate as an injected (checkpointed, settable) hyperparameter.
-
-    optim_config: the config's ``optim`` section (``learning_rate``, ``b1``, ``b2``). One
-    object per setting: ``tx`` is a static field of :class:`TrainState`, so a new object
-    would make ``jit`` compile the step again for every new state.
+    optim_config: the config's ``optim`` section (``learning_rate``, ``b1``, ``b2``,
+    ``plateau_factor``, ``plateau_patience``). Equal settings give equal (hashable) objects:
+    ``tx`` is a static field of :class:`TrainState`, so jit reuses its compiled steps.
     """
-    key = (optim_config.learning_rate, optim_config.b1, optim_config.b2)
-    if key not in _OPTIMIZERS:
-        _OPTIMIZERS[key] = optax.inject_hyperparams(optax.adam)(learning_rate=key[0], b1=key[1], b2=key[2])
-    return _OPTIMIZERS[key]
+    return PlateauAdam(learning_rate=optim_config.learning_rate, b1=optim_config.b1, b2=optim_config.b2,
+                       factor=optim_config.plateau_factor, patience=optim_config.plateau_patience)
 
 
 def create_train_state(rng, model_config, optim_config, image_size) -> TrainState:
@@ -215,7 +211,7 @@ def learning_rate(state: TrainState) -> float:
 
 def set_learning_rate(state: TrainState, value: float) -> TrainState:
     """A state whose optimiser uses ``value`` from the next step on (moments untouched)."""
-    hyper = dict(state.opt_state.hyperparams)
-    old = hyper["learning_rate"]
-    hyper["learning_rate"] = jnp.asarray(value, dtype=old.dtype)
-    return state.replace(opt_state=state.opt_state._replace(hyperparams=hyper))
+    inner = state.opt_state.inner
+    hyper = dict(inner.hyperparams)
+    hyper["learning_rate"] = jnp.asarray(value, dtype=hyper["learning_rate"].dtype)
+    return state.replace(opt_state=state.opt_state._replace(inner=inner._replace(hyperparams=hyper)))

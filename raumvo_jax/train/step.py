@@ -25,13 +25,15 @@ processes (hosts) see :mod:`raumvo_jax.train.distributed`.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from ml_collections import FrozenConfigDict
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from raumvo_jax.configs import to_json
 from raumvo_jax.geometry import so3
 from raumvo_jax.losses import total_loss, triplet_losses
 from raumvo_jax.nets import disparity_to_depth
@@ -139,56 +141,55 @@ def make_loss_fn(model_config, loss_config, f2f_config, phase: int):
     return loss_fn
 
 
-_STEP_CACHE: dict = {}
-
-
 def make_train_step(model_config, loss_config, f2f_config, phase: int, *, jit: bool = True):
     """The step of a phase: ``train_step(state, batch) -> (state, metrics)`` (jitted, state donated).
 
     model_config, loss_config, f2f_config: the config's ``model``, ``loss`` and ``f2f``
     sections. metrics: float32 scalars ``loss``, each loss term, ``grad_norm``,
     ``skipped`` (1.0 when the update was skipped), ``learning_rate``.
-    Jitted steps are cached by the parts of the config they use: a resumed
-    run (or another test) in the same process reuses the compiled step.
+    The sections travel frozen as static arguments of one jitted function, so jax's own
+    cache gives a resumed run (or another test) in the same process the compiled step of
+    equal sections.
     """
-    relevant = {"model": model_config, "weights": phase_weights(loss_config, phase),
-                "ssim_weight": loss_config.ssim_weight, "automask": loss_config.automask,
-                "f2f": f2f_config if phase == 2 and loss_config.rotation != 0 else None}
-    key = (to_json(relevant), phase, jit)
-    if key not in _STEP_CACHE:
-        _STEP_CACHE[key] = _make_train_step(make_loss_fn(model_config, loss_config, f2f_config, phase), jit)
-    return _STEP_CACHE[key]
+    phase_weights(loss_config, phase)  # a bad phase: the error now, not at the first call
+    sections = {"model": FrozenConfigDict(model_config), "loss": FrozenConfigDict(loss_config),
+                "f2f": FrozenConfigDict(f2f_config), "phase": phase}
+    return functools.partial(_jitted_train_step if jit else _train_step, **sections)
 
 
-def _make_train_step(loss_fn, jit: bool):
+def _train_step(state: TrainState, batch, *, model, loss, f2f, phase):
+    """One step (the module docstring); ``model``, ``loss``, ``f2f``: frozen config sections."""
+    return _step(make_loss_fn(model, loss, f2f, phase), state, batch)
 
-    def train_step(state: TrainState, batch):
-        _check_batch(batch)
-        rng, step_rng = jax.random.split(jax.random.wrap_key_data(state.rng))
-        grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-        (loss, (terms, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, step_rng)
-        grad_norm = optax.tree.norm(grads)
-        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        # Zero the gradients before the update so that NaN cannot reach Adam's moments, then select.
-        safe_grads = jax.tree_util.tree_map(lambda g: jnp.where(finite, g, jnp.zeros_like(g)), grads)
-        updates, new_opt_state = state.tx.update(safe_grads, state.opt_state, state.params)
-        new_params = optax.apply_updates(state.params, updates)
-        keep = lambda new, old: jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731
-        new_state = state.replace(
-            step=state.step + 1,
-            params=keep(new_params, state.params),
-            batch_stats=keep(new_stats, state.batch_stats),
-            opt_state=keep(new_opt_state, state.opt_state),
-            rng=jax.random.key_data(rng),
-            num_skipped=state.num_skipped + jnp.where(finite, 0, 1).astype(state.num_skipped.dtype),
-        )
-        metrics = {k: jnp.asarray(v, jnp.float32) for k, v in terms.items()}
-        metrics.update(loss=jnp.asarray(loss, jnp.float32), grad_norm=jnp.asarray(grad_norm, jnp.float32),
-                       skipped=jnp.where(finite, 0.0, 1.0).astype(jnp.float32),
-                       learning_rate=jnp.asarray(state.opt_state.hyperparams["learning_rate"], jnp.float32))
-        return new_state, metrics
 
-    return jax.jit(train_step, donate_argnums=0) if jit else train_step
+_jitted_train_step = jax.jit(_train_step, static_argnames=("model", "loss", "f2f", "phase"), donate_argnums=0)
+
+
+def _step(loss_fn, state: TrainState, batch):
+    _check_batch(batch)
+    rng, step_rng = jax.random.split(jax.random.wrap_key_data(state.rng))
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    (loss, (terms, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, step_rng)
+    grad_norm = optax.tree.norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    # Zero the gradients before the update so that NaN cannot reach Adam's moments, then select.
+    safe_grads = jax.tree_util.tree_map(lambda g: jnp.where(finite, g, jnp.zeros_like(g)), grads)
+    updates, new_opt_state = state.tx.update(safe_grads, state.opt_state, state.params)
+    new_params = optax.apply_updates(state.params, updates)
+    keep = lambda new, old: jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731
+    new_state = state.replace(
+        step=state.step + 1,
+        params=keep(new_params, state.params),
+        batch_stats=keep(new_stats, state.batch_stats),
+        opt_state=keep(new_opt_state, state.opt_state),
+        rng=jax.random.key_data(rng),
+        num_skipped=state.num_skipped + jnp.where(finite, 0, 1).astype(state.num_skipped.dtype),
+    )
+    metrics = {k: jnp.asarray(v, jnp.float32) for k, v in terms.items()}
+    metrics.update(loss=jnp.asarray(loss, jnp.float32), grad_norm=jnp.asarray(grad_norm, jnp.float32),
+                   skipped=jnp.where(finite, 0.0, 1.0).astype(jnp.float32),
+                   learning_rate=jnp.asarray(state.opt_state.hyperparams["learning_rate"], jnp.float32))
+    return new_state, metrics
 
 
 def make_mesh(devices=None) -> Mesh:
