@@ -55,9 +55,15 @@ _PROGRAM = textwrap.dedent('''
 
     state, value = update(state, batch)
     host = distributed.host_value({"w": state["w"], "key": jax.random.key_data(state["key"]), "loss": value})
+    from raumvo_jax.train.plateau import PlateauAdam              # the learning-rate plateau on the mesh
+    tx = PlateauAdam(learning_rate=1e-3, b1=0.9, b2=0.999, factor=0.5, patience=1)
+    opt_state = replicate(tx.init({"w": np.zeros(3, np.float32)}), mesh)
+    for mean in (2.0, 2.0):                                          # the second is not lower: halved
+        opt_state, halved = tx.end_epoch(opt_state, mean, put=lambda x: replicate(x, mesh))
+    rate = distributed.host_value(opt_state.hyperparams["learning_rate"])
     verdict = distributed.broadcast_from_primary(float(index + 1))   # every process gets the primary's
     distributed.barrier("test_done")
-    np.savez(out, w=host["w"], key=host["key"], loss=host["loss"], verdict=verdict,
+    np.savez(out, w=host["w"], key=host["key"], loss=host["loss"], verdict=verdict, rate=rate, halved=halved,
              seed=distributed.process_seed(5), primary=distributed.is_primary())
 ''')
 
@@ -92,6 +98,7 @@ def test_two_processes_match_one(tmp_path):
         np.testing.assert_allclose(two["w"], one["w"], rtol=1e-6, atol=1e-7)
         np.testing.assert_array_equal(two["key"], one["key"])     # the replicated key advanced the same
         assert float(two["verdict"]) == 1.0                      # process 0's value on both
+        assert bool(two["halved"]) and float(two["rate"]) == float(np.float32(5e-4)) == float(one["rate"])
         assert bool(two["primary"]) == (index == 0)
     seeds = {int(np.load(tmp_path / f"out_2_{i}.npz")["seed"]) for i in (0, 1)}
     assert len(seeds) == 2 and int(one["seed"]) == 5 and 5 in seeds  # own sampler seeds; process 0 keeps the run's

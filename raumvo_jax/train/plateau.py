@@ -29,6 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from raumvo_jax.train.distributed import host_value
+
 __all__ = ["PlateauAdam", "PlateauState", "plateau_update", "legacy_opt_state"]
 
 
@@ -101,7 +103,7 @@ class PlateauAdam:
         ``put`` (e.g. ``lambda x: replicate(x, mesh)`` for a state on a mesh); the moments stay where
         they are. ``reduced``: the learning rate was multiplied by ``factor`` (the count restarts).
         """
-        rate, bits, bad = jax.device_get((state.hyperparams["learning_rate"], state.best, state.bad_epochs))
+        rate, bits, bad = host_value((state.hyperparams["learning_rate"], state.best, state.bad_epochs))
         plateau = plateau_update({"best": _from_bits(bits), "bad_epochs": int(bad)}, mean_loss)
         reduced = plateau["bad_epochs"] >= self.patience
         if reduced:
@@ -111,7 +113,7 @@ class PlateauAdam:
 
     def restart(self, state: PlateauState, put: Callable = jnp.asarray) -> PlateauState:
         """The rule started afresh (no lowest mean yet), the learning rate kept (the phase switch)."""
-        rate = jax.device_get(state.hyperparams["learning_rate"])
+        rate = host_value(state.hyperparams["learning_rate"])
         return _with_plateau(state, rate, {"best": None, "bad_epochs": 0}, put)
 
 
