@@ -33,6 +33,7 @@ import numpy as np
 
 from raumvo_jax._atomic import atomic_write_json, atomic_write_text
 from raumvo_jax._errors import UserError
+from raumvo_jax.eval.depth import depth_strip  # one home (eval.depth); demo.depth_strip kept for callers
 
 # The demo's world and training: small enough for under 5 minutes on an idle 2-core CPU.
 DEMO = {
@@ -194,38 +195,6 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], test_frames: in
              "trajectories": str(trajectories), "table": str(table_path), "metrics": str(metrics_path),
              "trajectory plot": str(plot_path), "depth strip": str(strip_path)}
     return {"paths": paths, "metrics": metrics, "depth": depth, "table": table, "timings": timings}
-
-
-def depth_strip(image, predicted, ground_truth, *, min_depth: float = 1e-3, max_depth: float = 80.0) -> np.ndarray:
-    """(3H, W, 3) uint8: the input frame above the predicted and the ground-truth disparity.
-
-    image: (H, W, 3) uint8 RGB; predicted: (h, w) depth in metres (the network's scale;
-    brought to (H, W) as the depth errors do, ``raumvo_jax.eval.depth.resize_depth``);
-    ground_truth: (H, W) metres, 0 = none (sky). The prediction is multiplied by its median
-    ratio median(gt) / median(pred) over the pixels with ground truth in (min_depth,
-    max_depth) (Monodepth2's per-image scaling), so that both disparities (1 / depth, 1/m)
-    share one colour scale (``disparity_image`` from 0 to the 95th percentile of both):
-    pixels without ground truth are 0 (black).
-    """
-    from raumvo_jax.eval import disparity_image
-    from raumvo_jax.eval.depth import resize_depth
-
-    image = np.asarray(image)
-    gt = np.asarray(ground_truth, np.float64)
-    H, W = gt.shape
-    if image.shape != (H, W, 3) or image.dtype != np.uint8:
-        raise ValueError(f"depth_strip: expected a ({H}, {W}, 3) uint8 image, got {image.shape} {image.dtype}")
-    pred = np.asarray(resize_depth(predicted, (W, H)), np.float64)
-    valid = (gt > min_depth) & (gt < max_depth)
-    if not valid.any():
-        raise ValueError("depth_strip: the frame has no ground-truth depth in "
-                         f"({min_depth:g}, {max_depth:g}) m")
-    scale = np.median(gt[valid]) / np.median(pred[valid])
-    pred_disp = 1.0 / (scale * pred)
-    gt_disp = np.where(gt > 0, 1.0 / np.where(gt > 0, gt, 1.0), 0.0)
-    vmax = float(np.percentile(np.concatenate([pred_disp.ravel(), gt_disp[gt > 0]]), 95))
-    return np.concatenate([image, disparity_image(pred_disp, vmin=0.0, vmax=vmax),
-                           disparity_image(gt_disp, vmin=0.0, vmax=vmax)], axis=0)
 
 
 def write_depth_strip(path: pathlib.Path, model, sequence, index: int) -> pathlib.Path:

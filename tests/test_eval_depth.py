@@ -299,3 +299,26 @@ def test_depth_table_has_a_row_per_sequence_and_scaling():
     lines = table.strip().splitlines()
     assert len(lines) == 6 and lines[0].startswith("| sequence | scaling | abs_rel | sq_rel |")
     assert lines[2] == "| 09 | median | 0.000 | 0.000 | 0.000 | 0.000 | 1.000 | 1.000 | 1.000 | 0.500 | 0.000 | 3 |"
+
+
+# ----------------------------------------------------------------------------- the depth strip
+
+def test_depth_strip_draws_sparse_points_as_squares_the_nearest_on_top():
+    from raumvo_jax.eval.depth import depth_strip
+
+    gt = np.zeros((9, 12))
+    gt[4, 3], gt[4, 5], gt[1, 10] = 5.0, 20.0, 10.0   # two points 2 px apart: their 3x3 squares overlap in column 4
+    predicted = np.full((9, 12), 4.0)
+    image = np.full((9, 12, 3), 7, np.uint8)
+    plain = depth_strip(image, predicted, gt)
+    wide = depth_strip(image, predicted, gt, point_radius=1)
+    assert wide.shape == (27, 12, 3) and np.array_equal(wide[:18], plain[:18])  # frame and prediction unchanged
+    black = plain[18, 0]
+    lidar, points = wide[18:], plain[18:]
+    assert np.array_equal(lidar[3:6, 2:5], np.broadcast_to(points[4, 3], (3, 3, 3)))  # 5 m: the nearest, on top
+    assert np.array_equal(lidar[3:6, 5:7], np.broadcast_to(points[4, 5], (3, 2, 3)))
+    assert np.array_equal(lidar[0:3, 9:12], np.broadcast_to(points[1, 10], (3, 3, 3)))
+    assert np.array_equal(lidar[7:, :], np.broadcast_to(black, (2, 12, 3)))
+    assert not np.array_equal(points[4, 3], points[4, 5]) and not np.array_equal(points[4, 3], black)
+    with pytest.raises(ValueError, match="point_radius"):
+        depth_strip(image, predicted, gt, point_radius=-1)

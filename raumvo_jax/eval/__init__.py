@@ -10,7 +10,7 @@ The API other stages call (stable; see ``docs/INTERFACES.md``, section Evaluatio
   (the ``metrics.json`` dict)
 - depth: :func:`depth_errors` (Eigen et al.'s seven errors, Monodepth2's protocol), :func:`crop_mask`,
   :func:`resize_depth`, :func:`predict_depths`, :func:`sequence_depth_errors`,
-  :func:`evaluate_depth_sequence`, :func:`disparity_image`, :func:`format_depth_table`
+  :func:`evaluate_depth_sequence`, :func:`disparity_image`, :func:`depth_strip`, :func:`format_depth_table`
 - output: :func:`format_table`, :func:`write_tables`, :func:`plot_trajectories`,
   :func:`plot_segment_errors`, :func:`plot_rotation_errors`
 
@@ -26,6 +26,7 @@ from raumvo_jax.eval.depth import (
     SCALINGS,
     crop_mask,
     depth_errors,
+    depth_strip,
     disparity_image,
     evaluate_depth_sequence,
     format_depth_table,

@@ -16,6 +16,9 @@ Public API
 - :func:`evaluate_depth_sequence` ``(predict_depth, frames, gt_depths, ...) -> dict``: one call
   for reports: the network run over a sequence, ``{scaling: depth_errors-dict}``
 - :func:`disparity_image` ``(disparity (H, W)) -> (H, W, 3) uint8``: Monodepth2's magma picture
+- :func:`depth_strip` ``(image, predicted, ground_truth, *, point_radius=0) -> (3H, W, 3) uint8``:
+  the frame above the predicted and the ground-truth disparity on one colour scale (dense
+  ground truth, or sparse LiDAR points drawn ``point_radius`` pixels wide)
 - :func:`format_depth_table` ``({sequence: {scaling: dict}}) -> str``: a markdown table
 
 Protocol (Monodepth2's ``evaluate_depth.py``; Eigen, Puhrsch and Fergus, NIPS 2014)
@@ -60,7 +63,7 @@ from collections.abc import Callable, Iterable
 import numpy as np
 
 __all__ = ["DEPTH_ERRORS", "SCALINGS", "CROPS", "depth_errors", "crop_mask", "resize_depth", "predict_depths",
-           "sequence_depth_errors", "evaluate_depth_sequence", "disparity_image", "format_depth_table"]
+           "sequence_depth_errors", "evaluate_depth_sequence", "disparity_image", "depth_strip", "format_depth_table"]
 
 DEPTH_ERRORS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 SCALINGS = ("median", "sequence_median", "none")
@@ -309,6 +312,45 @@ def disparity_image(disparity, *, vmin: float | None = None, vmax: float | None 
     hi = float(np.percentile(disparity, 95)) if vmax is None else float(vmax)
     unit = np.clip((disparity - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.zeros_like(disparity)
     return (colormaps["magma"](unit)[..., :3] * 255).astype(np.uint8)
+
+
+def depth_strip(image, predicted, ground_truth, *, min_depth: float = 1e-3, max_depth: float = 80.0,
+                point_radius: int = 0) -> np.ndarray:
+    """(3H, W, 3) uint8: the input frame above the predicted and the ground-truth disparity.
+
+    image: (H, W, 3) uint8 RGB; predicted: (h, w) depth in metres (the network's scale;
+    brought to (H, W) as the depth errors do, :func:`resize_depth`); ground_truth: (H, W)
+    metres, 0 = none (the synthetic world's sky, or every pixel without a LiDAR point). The
+    prediction is multiplied by its median ratio median(gt) / median(pred) over the pixels with
+    ground truth in (min_depth, max_depth) (Monodepth2's per-image scaling), so that both
+    disparities (1 / depth, 1/m) share one colour scale (:func:`disparity_image` from 0 to the
+    95th percentile of both): pixels without ground truth are 0 (black). point_radius: each
+    ground-truth pixel drawn as a (2r + 1)-pixel square, the nearest point on top (a grey
+    dilation of the disparity), so that a sparse LiDAR scan reads as points; 0 draws pixels as
+    they are (dense ground truth).
+    """
+    import cv2
+
+    image = np.asarray(image)
+    gt = np.asarray(ground_truth, np.float64)
+    H, W = gt.shape
+    if image.shape != (H, W, 3) or image.dtype != np.uint8:
+        raise ValueError(f"depth_strip: expected a ({H}, {W}, 3) uint8 image, got {image.shape} {image.dtype}")
+    if not (isinstance(point_radius, (int, np.integer)) and point_radius >= 0):
+        raise ValueError(f"depth_strip: 'point_radius' must be an integer >= 0, got {point_radius!r}")
+    pred = np.asarray(resize_depth(predicted, (W, H)), np.float64)
+    valid = (gt > min_depth) & (gt < max_depth)
+    if not valid.any():
+        raise ValueError("depth_strip: the frame has no ground-truth depth in "
+                         f"({min_depth:g}, {max_depth:g}) m")
+    scale = np.median(gt[valid]) / np.median(pred[valid])
+    pred_disp = 1.0 / (scale * pred)
+    gt_disp = np.where(gt > 0, 1.0 / np.where(gt > 0, gt, 1.0), 0.0)
+    vmax = float(np.percentile(np.concatenate([pred_disp.ravel(), gt_disp[gt > 0]]), 95))
+    if point_radius:
+        gt_disp = cv2.dilate(gt_disp, np.ones((2 * point_radius + 1,) * 2, np.uint8))
+    return np.concatenate([image, disparity_image(pred_disp, vmin=0.0, vmax=vmax),
+                           disparity_image(gt_disp, vmin=0.0, vmax=vmax)], axis=0)
 
 
 def format_depth_table(sequences: dict) -> str:
