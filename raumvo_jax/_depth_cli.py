@@ -4,6 +4,7 @@ Examples::
 
     raumvo depth --checkpoint runs/cpu_small --data ROOT --seqs 09 --out DIR
     raumvo depth --checkpoint runs/cpu_small --images FOLDER --gt DEPTHS --out DIR --which simple_mono_vo
+    raumvo depth --checkpoint runs/cpu_small --raw KITTI_RAW --split eigen/test_files.txt --out DIR
 
 Writes, per sequence (``--images``: named after its folder), ``DIR/NN/<frame>.npy`` (float32
 depth in metres up to the network's scale, at the frame's own size) and
@@ -14,6 +15,16 @@ world's own ``ROOT/sequences/NN/depth/``), Eigen et al.'s seven errors per seque
 per-image (``median``) and per-sequence (``sequence_median``) scaling, go to
 ``DIR/depth_metrics.json`` and ``DIR/depth_metrics.md`` (:mod:`raumvo_jax.eval.depth`).
 
+``--raw ROOT``: a KITTI raw root (``ROOT/DATE/DRIVE/image_02/data``, ``velodyne_points/data``,
+``ROOT/DATE/calib_*.txt``, :mod:`raumvo_jax.data.kitti_raw`); the ground truth is each frame's
+Velodyne scan projected as Monodepth2's ``generate_depth_map`` (``--lidar-depth velodyne``, the
+default: the point's Velodyne x, as Monodepth2's ``export_gt_depth.py`` makes the Eigen split's
+ground truth; ``camera``: z in the camera), stored as float32 as that script does, with the
+Garg crop by default. ``--split FILE`` (Monodepth2's ``folder frame side`` lines) scores its
+frames as one set named after the file (Eigen's numbers: means over all its images); the maps
+go to ``DIR/DRIVE/`` (``DRIVE_image_03`` for side ``r``). Without ``--split`` every drive under
+ROOT (camera 2) is a sequence of its own.
+
 Every input is checked before the model is loaded; outputs are written to hidden temporary
 folders and files beside their final names and moved into place only when every sequence is
 done, so a failed run leaves nothing half written.
@@ -22,6 +33,7 @@ done, so a failed run leaves nothing half written.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import shutil
 import tempfile
@@ -42,11 +54,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", help="KITTI-layout root (ROOT/sequences/NN/image_2)")
     src.add_argument("--images", help="a folder of images, in name order")
+    src.add_argument("--raw", help="KITTI raw root (ROOT/DATE/DRIVE/image_02/data, velodyne_points/data, "
+                                   "ROOT/DATE/calib_*.txt): ground truth from the Velodyne scans")
+    parser.add_argument("--split", default=None,
+                        help="with --raw: a Monodepth2 split file of 'DATE/DRIVE FRAME SIDE' lines (side l or r), "
+                             "scored as one set (default: every drive under ROOT, camera 2)")
+    parser.add_argument("--lidar-depth", default=None, choices=("velodyne", "camera"),
+                        help="with --raw: the depth of a LiDAR point, its Velodyne x (Monodepth2's Eigen ground "
+                             "truth, the default) or its z in the camera")
     parser.add_argument("--seqs", nargs="+", default=None, help="sequences of --data (default: 09 10)")
     parser.add_argument("--gt", default=None,
                         help="folder of ground-truth depths <frame>.npy (metres, 0 = none) for the one sequence; "
                              "--data default: ROOT/sequences/NN/depth when it exists")
-    parser.add_argument("--crop", default=None, choices=D.CROPS, help="evaluate inside a KITTI crop only")
+    parser.add_argument("--crop", default=None, choices=(*D.CROPS, "none"),
+                        help="evaluate inside a KITTI crop only (default: garg with --raw, none otherwise)")
     parser.add_argument("--min-depth", type=float, default=1e-3, help="ground truth kept above this (m)")
     parser.add_argument("--max-depth", type=float, default=80.0, help="ground truth kept below this (m); "
                         "predictions are clipped to [min, max] after scaling")
@@ -92,9 +113,16 @@ def _ground_truth(seq, folder: str, min_depth: float, max_depth: float) -> list[
 
 
 def _sources(args) -> list[tuple]:
-    """``[(sequence, ground-truth paths or None)]``, every input checked."""
+    """``[(name, [(sequence, ground truth or None)])]``, every input checked: one entry per
+    set of frames scored together; a ground truth is a callable returning the (H, W) depths of
+    its sequence's frames in order."""
     from raumvo_jax import data
 
+    if args.raw is not None:
+        return _raw_sources(args)
+    for option in ("split", "lidar_depth"):
+        if getattr(args, option) is not None:
+            raise UserError(f"--{option.replace('_', '-')} belongs to --raw (a KITTI raw root)")
     if args.images is not None:
         if args.seqs is not None:
             raise UserError("--seqs belongs to --data; --images reads one folder")
@@ -111,8 +139,29 @@ def _sources(args) -> list[tuple]:
         if folder is None and args.data is not None:
             own = os.path.join(args.data, "sequences", seq.name, "depth")
             folder = own if os.path.isdir(own) else None
-        out.append((seq, None if folder is None else _ground_truth(seq, folder, args.min_depth, args.max_depth)))
+        paths = None if folder is None else _ground_truth(seq, folder, args.min_depth, args.max_depth)
+        out.append((seq.name, [(seq, None if paths is None else (lambda p=paths: (np.load(f) for f in p)))]))
     return out
+
+
+def _raw_sources(args) -> list[tuple]:
+    """The sources of ``--raw``: the split as one set, or every drive under the root as its own."""
+    from raumvo_jax import data
+
+    for option in ("seqs", "gt"):
+        if getattr(args, option) is not None:
+            raise UserError(f"--{option} belongs to --data / --images; --raw's ground truth is its Velodyne scans")
+    velodyne = (args.lidar_depth or "velodyne") == "velodyne"
+
+    def lidar(drive):  # float32, as Monodepth2's export_gt_depth.py stores the Eigen ground truth
+        return lambda: (drive.lidar_depth(i, velodyne_depth=velodyne).astype(np.float32)
+                        for i in range(drive.sequence.num_frames))
+
+    if args.split is not None:
+        drives = data.open_kitti_raw_split(args.raw, args.split)
+        return [(_stem(args.split), [(d.sequence, lidar(d)) for d in drives])]
+    drives = [data.open_kitti_raw_drive(args.raw, folder) for folder in data.list_kitti_raw_drives(args.raw)]
+    return [(d.sequence.name, [(d.sequence, lidar(d))]) for d in drives]
 
 
 def _write_sequence(seq, model, folder: str, batch_size: int, progress: bool):
@@ -133,13 +182,22 @@ def _write_sequence(seq, model, folder: str, batch_size: int, progress: bool):
         yield depth
 
 
+def _unit_depths(members, model, args, done):
+    """The predictions of every sequence of one scored set, each written into its temporary folder."""
+    for seq, _ in members:
+        tmp = tempfile.mkdtemp(prefix=f".{seq.name}.", suffix=".tmp", dir=args.out)
+        done.append((tmp, os.path.join(args.out, seq.name)))
+        yield from _write_sequence(seq, model, tmp, args.batch_size, not args.no_progress)
+
+
 def run(args) -> int:
     if args.batch_size < 1:
         raise UserError(f"--batch-size must be >= 1, got {args.batch_size}")
     if not 0 < args.min_depth < args.max_depth:
         raise UserError(f"need 0 < --min-depth < --max-depth, got {args.min_depth:g} and {args.max_depth:g}")
+    args.crop = None if args.crop == "none" else args.crop or ("garg" if args.raw is not None else None)
     sources = _sources(args)  # every sequence and ground truth checked before the model is loaded
-    names = [seq.name for seq, _ in sources]
+    names = [seq.name for _, members in sources for seq, _ in members]
     if len(set(names)) != len(names):
         raise UserError(f"sequences given twice: {' '.join(names)}")
     from raumvo_jax.train.model import load_model_for_command
@@ -150,20 +208,20 @@ def run(args) -> int:
     done: list[tuple[str, str]] = []  # (temporary folder, final folder)
     metrics = {}
     try:
-        for seq, gt_paths in sources:
-            tmp = tempfile.mkdtemp(prefix=f".{seq.name}.", suffix=".tmp", dir=args.out)
-            done.append((tmp, os.path.join(args.out, seq.name)))
-            depths = _write_sequence(seq, model, tmp, args.batch_size, not args.no_progress)
-            if gt_paths is None:
+        for name, members in sources:
+            depths = _unit_depths(members, model, args, done)
+            count = sum(seq.num_frames for seq, _ in members)
+            if members[0][1] is None:
                 for _ in depths:
                     pass
-                print(f"{seq.name}: {seq.num_frames} depth maps")
+                print(f"{name}: {count} depth maps")
                 continue
-            errors = D.sequence_depth_errors(depths, (np.load(p) for p in gt_paths), scalings=SCALINGS_REPORTED,
+            gt_depths = itertools.chain.from_iterable(gt() for _, gt in members)
+            errors = D.sequence_depth_errors(depths, gt_depths, scalings=SCALINGS_REPORTED,
                                              min_depth=args.min_depth, max_depth=args.max_depth, crop=args.crop)
-            metrics[seq.name] = errors
+            metrics[name] = errors
             e = errors["median"]
-            print(f"{seq.name}: {seq.num_frames} depth maps; median scaling abs_rel {e['abs_rel']:.3f}, "
+            print(f"{name}: {count} depth maps; median scaling abs_rel {e['abs_rel']:.3f}, "
                   f"a1 {e['a1']:.3f}; sequence scaling abs_rel {errors['sequence_median']['abs_rel']:.3f}")
         for tmp, final in done:
             if os.path.isdir(final):
@@ -179,6 +237,7 @@ def run(args) -> int:
 
         report = {"checkpoint": os.path.abspath(args.checkpoint), "which": args.which, "crop": args.crop,
                   "min_depth": args.min_depth, "max_depth": args.max_depth, "sequences": metrics,
+                  **({"lidar_depth": args.lidar_depth or "velodyne"} if args.raw is not None else {}),
                   "protocol": "Eigen et al. 2014 errors as Monodepth2's evaluate_depth.py (means over images); "
                               "median: per-image median(gt)/median(pred); sequence_median: one scale, the median "
                               "of the per-image ratios; predictions clipped to [min_depth, max_depth] after scaling"}

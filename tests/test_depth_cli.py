@@ -182,3 +182,126 @@ def test_a_failure_midway_leaves_nothing_half_written(world, run_dir, tmp_path, 
     code, err = _run(capsys, "--checkpoint", run_dir, "--data", world, "--seqs", "00", "--out", out)
     assert code == 2 and "disk full" in err and len(calls) == 5
     assert sorted(os.listdir(out)) == ["00"] and os.listdir(out / "00") == ["old.npy"]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# --raw: a KITTI raw root, ground truth from the Velodyne scans (data.kitti_raw)
+
+def _raw_root(world, tmp_path):
+    """Two dates: 3 frames of 64x32 (the world's) and 2 of 80x40, random Velodyne scans."""
+    import test_data_kitti_raw as R
+
+    root = tmp_path / "raw"
+    seq = _sequence(world)
+    rng = np.random.default_rng(1)
+    for date, drive, size, frames in [("2011_09_26", "2011_09_26_drive_sfnd_sync", (64, 32), (0, 10, 20)),
+                                      ("2011_09_28", "2011_09_28_drive_0001_sync", (80, 40), (5, 6))]:
+        R._write_calib(root / date, size=size)
+        (root / date / drive / "image_02" / "data").mkdir(parents=True)
+        (root / date / drive / "velodyne_points" / "data").mkdir(parents=True)
+        for i, k in enumerate(frames):
+            im = cv2.resize(seq.image(i), size, interpolation=cv2.INTER_LINEAR)
+            cv2.imwrite(str(root / date / drive / "image_02" / "data" / f"{k:010d}.png"), im[..., ::-1])
+            points = rng.uniform([1, -15, -8, 0], [40, 15, 2, 1], size=(4000, 4)).astype(np.float32)
+            points.tofile(root / date / drive / "velodyne_points" / "data" / f"{k:010d}.bin")
+    return root
+
+
+def _raw_expected(root, folder, frames, model, velodyne_depth=True):
+    from raumvo_jax.data import open_kitti_raw_drive
+
+    drive = open_kitti_raw_drive(root, folder, frames=frames)
+    images = [drive.sequence.image(i) for i in range(len(frames))]
+    gts = [drive.lidar_depth(i, velodyne_depth=velodyne_depth).astype(np.float32) for i in range(len(frames))]
+    return _expected_depths(model, images, drive.sequence.image_size), gts
+
+
+def test_raw_split_is_scored_as_one_set_against_the_lidar_depth(world, run_dir, model, tmp_path, capsys):
+    root = _raw_root(world, tmp_path)
+    split = tmp_path / "eigen_test.txt"
+    split.write_text("2011_09_26/2011_09_26_drive_sfnd_sync 0000000010 l\n2011_09_28/2011_09_28_drive_0001_sync 6 l\n"
+                     "2011_09_26/2011_09_26_drive_sfnd_sync 0000000000 l\n")
+    out = tmp_path / "out"
+    code, err = _run(capsys, "--checkpoint", run_dir, "--raw", root, "--split", split, "--out", out)
+    assert code == 0, err
+    assert sorted(os.listdir(out)) == ["2011_09_26_drive_sfnd_sync", "2011_09_28_drive_0001_sync",
+                                       "depth_metrics.json", "depth_metrics.md"]
+    pred_a, gt_a = _raw_expected(root, "2011_09_26/2011_09_26_drive_sfnd_sync", [10, 0], model)
+    pred_b, gt_b = _raw_expected(root, "2011_09_28/2011_09_28_drive_0001_sync", [6], model)
+    written_a = [np.load(out / "2011_09_26_drive_sfnd_sync" / f"{k:010d}.npy") for k in (10, 0)]
+    np.testing.assert_allclose(np.stack(written_a), pred_a, rtol=1e-5)
+    assert np.load(out / "2011_09_28_drive_0001_sync" / "0000000006.npy").shape == (40, 80)
+    report = json.loads((out / "depth_metrics.json").read_text())
+    assert report["crop"] == "garg" and report["lidar_depth"] == "velodyne" and set(report["sequences"]) == {"eigen_test"}
+    # grouped by drive (in the order they first appear), each drive's frames in file order
+    ref = D.sequence_depth_errors([*pred_a, *pred_b], [*gt_a, *gt_b], crop="garg")
+    for scaling in ("median", "sequence_median"):
+        got = report["sequences"]["eigen_test"][scaling]
+        assert got["num_images"] == 3 and got["num_pixels"] == ref[scaling]["num_pixels"] > 30
+        for k in D.DEPTH_ERRORS:
+            assert got[k] == pytest.approx(ref[scaling][k], rel=1e-6), (scaling, k)
+    assert "| eigen_test | median |" in (out / "depth_metrics.md").read_text()
+
+
+def test_raw_root_without_a_split_scores_every_drive_with_the_camera_depth(world, run_dir, model, tmp_path, capsys):
+    root = _raw_root(world, tmp_path)
+    out = tmp_path / "out"
+    code, err = _run(capsys, "--checkpoint", run_dir, "--raw", root, "--lidar-depth", "camera", "--crop", "none",
+                     "--out", out)
+    assert code == 0, err
+    report = json.loads((out / "depth_metrics.json").read_text())
+    assert set(report["sequences"]) == {"2011_09_26_drive_sfnd_sync", "2011_09_28_drive_0001_sync"}
+    assert report["crop"] is None and report["lidar_depth"] == "camera"
+    pred, gts = _raw_expected(root, "2011_09_28/2011_09_28_drive_0001_sync", [5, 6], model, velodyne_depth=False)
+    got = report["sequences"]["2011_09_28_drive_0001_sync"]["median"]
+    assert got["abs_rel"] == pytest.approx(D.depth_errors(np.stack(gts), pred)["abs_rel"], rel=1e-6)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--split", "SPLIT"], "--split belongs to --raw"),
+    (["--lidar-depth", "camera"], "--lidar-depth belongs to --raw"),
+])
+def test_raw_options_without_raw_are_one_line(world, run_dir, tmp_path, capsys, extra, message):
+    extra = [str(tmp_path / "s.txt") if e == "SPLIT" else e for e in extra]
+    out = tmp_path / "out"
+    code, err = _run(capsys, "--checkpoint", run_dir, "--data", world, "--seqs", "00", *extra, "--out", out)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("extra, split_text, message", [
+    (["--seqs", "00"], None, "--seqs belongs to --data / --images"),
+    (["--split", "SPLIT"], "2011_09_26/2011_09_26_drive_sfnd_sync 0000000010\n", "eigen_test.txt:1: expected"),
+    (["--split", "SPLIT"], "2011_09_26/2011_09_26_drive_sfnd_sync 0000000030 l\n", "0000000030.png"),
+    (["--split", "SPLIT"], "2011_09_26/2011_09_26_drive_sfnd_sync 10 r\n", "image_03/data"),
+])
+def test_bad_raw_input_is_one_line_and_nothing_is_written(world, run_dir, tmp_path, capsys, extra, split_text,
+                                                          message):
+    root = _raw_root(world, tmp_path)
+    split = tmp_path / "eigen_test.txt"
+    if split_text is not None:
+        split.write_text(split_text)
+    extra = [str(split) if e == "SPLIT" else e for e in extra]
+    out = tmp_path / "out"
+    code, err = _run(capsys, "--checkpoint", run_dir, "--raw", root, *extra, "--out", out)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_raw_on_the_real_sample(shared_data, run_dir, model, tmp_path, capsys):
+    root = shared_data / "kitti_raw"
+    split = tmp_path / "sample.txt"
+    split.write_text("2011_09_26/2011_09_26_drive_sfnd_sync 0000000020 l\n2011_09_26/2011_09_26_drive_sfnd_sync "
+                     "0000000070 l\n")
+    out = tmp_path / "out"
+    code, err = _run(capsys, "--checkpoint", run_dir, "--raw", root, "--split", split, "--out", out)
+    assert code == 0, err
+    pred, gts = _raw_expected(root, "2011_09_26/2011_09_26_drive_sfnd_sync", [20, 70], model)
+    written = np.stack([np.load(out / "2011_09_26_drive_sfnd_sync" / f"{k:010d}.npy") for k in (20, 70)])
+    assert written.shape == (2, 375, 1242)
+    np.testing.assert_allclose(written, pred, rtol=1e-5)
+    got = json.loads((out / "depth_metrics.json").read_text())["sequences"]["sample"]["median"]
+    ref = D.depth_errors(np.stack(gts), written, crop="garg")
+    assert got["num_pixels"] == ref["num_pixels"] > 10000  # the LiDAR points inside the Garg crop, 1e-3..80 m
+    assert got["abs_rel"] == pytest.approx(ref["abs_rel"], rel=1e-6)
