@@ -181,27 +181,10 @@ def align_translation_scale(
     if n < 8:
         return fail
     if translation_dir is None or rotation is None:
-        fx = K[0, 0]
-        best = None
-        for _ in range(essential_trials):
-            idx = rng.choice(n, max(5, int(round(essential_fraction * n))), replace=False)
-            try:  # a degenerate subset makes OpenCV's polynomial solver raise: skip that trial
-                E, mask = cv2.findEssentialMat(kpb[idx], kpa[idx], K, method=cv2.RANSAC, prob=0.999,
-                                               threshold=essential_threshold * fx)
-            except cv2.error:
-                continue
-            if E is None or E.shape != (3, 3):
-                continue
-            count = int(mask.sum())
-            if best is None or count > best[0]:
-                best = (count, E)
-        if best is None:
+        pose = _essential_pose(kpa, kpb, K, rng, essential_trials, essential_fraction, essential_threshold)
+        if pose is None:
             return fail
-        try:
-            _, R, t, _ = cv2.recoverPose(best[1], kpb, kpa, K)
-        except cv2.error:
-            return fail
-        R, t = R, t.ravel()
+        R, t = pose
     else:
         R = np.asarray(rotation, np.float64)
         t = np.asarray(translation_dir, np.float64)
@@ -213,17 +196,50 @@ def align_translation_scale(
         return fail._replace(cheirality_fraction=fraction)
     rays = np.linalg.solve(K, np.concatenate([kpa, np.ones((n, 1))], 1).T).T
     Y = rays * depth[:, None]
-    Xt, Yd = X[front], Y[front]
-    best_s, best_delta = float("nan"), np.inf
-    m = Xt.shape[0]
-    for _ in range(line_trials):
-        idx = rng.choice(m, max(1, int(round(line_fraction * m))), replace=False)
-        s = _ransac_scale(Xt[idx], Yd[idx], rng)
-        if np.isfinite(s) and abs(1.0 - s) < best_delta:
-            best_s, best_delta = s, abs(1.0 - s)
+    best_s, best_delta = _closest_to_one_scale(X[front], Y[front], rng, line_trials, line_fraction)
     if not np.isfinite(best_s) or best_delta > max_delta:
         return ScaleAlignment(fallback, best_s, False, fraction)
     return ScaleAlignment(best_s * t, best_s, True, fraction)
+
+
+def _essential_pose(kpa, kpb, K, rng, trials, fraction, threshold):
+    """``(R (3, 3), t (3,))`` from the essential matrix with the most RANSAC inliers over
+    ``trials`` subsets of ``fraction`` of the matches (threshold in normalised
+    coordinates), decomposed by ``recoverPose``; None when every trial or the decomposition fails."""
+    n = kpa.shape[0]
+    best = None
+    for _ in range(trials):
+        idx = rng.choice(n, max(5, int(round(fraction * n))), replace=False)
+        try:  # a degenerate subset makes OpenCV's polynomial solver raise: skip that trial
+            E, mask = cv2.findEssentialMat(kpb[idx], kpa[idx], K, method=cv2.RANSAC, prob=0.999,
+                                           threshold=threshold * K[0, 0])
+        except cv2.error:
+            continue
+        if E is None or E.shape != (3, 3):
+            continue
+        count = int(mask.sum())
+        if best is None or count > best[0]:
+            best = (count, E)
+    if best is None:
+        return None
+    try:
+        _, R, t, _ = cv2.recoverPose(best[1], kpb, kpa, K)
+    except cv2.error:
+        return None
+    return R, t.ravel()
+
+
+def _closest_to_one_scale(Xt, Yd, rng, trials, fraction):
+    """``(s, |1 - s|)``: of ``trials`` RANSAC line fits ``Yd = s Xt`` (:func:`_ransac_scale`) on
+    subsets of ``fraction`` of the points, the finite scale closest to 1 (nan, inf if none)."""
+    best_s, best_delta = float("nan"), np.inf
+    m = Xt.shape[0]
+    for _ in range(trials):
+        idx = rng.choice(m, max(1, int(round(fraction * m))), replace=False)
+        s = _ransac_scale(Xt[idx], Yd[idx], rng)
+        if np.isfinite(s) and abs(1.0 - s) < best_delta:
+            best_s, best_delta = s, abs(1.0 - s)
+    return best_s, best_delta
 
 
 def _ransac_scale(X, Y, rng, trials: int = 50, tol: float = 0.1):

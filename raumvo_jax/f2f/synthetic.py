@@ -93,50 +93,19 @@ def make_two_view_scenes(
         raise ValueError(f"make_two_view_scenes: argument 'structure' must be 'volume' or 'plane', got {structure!r}")
     K1 = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
     K = np.broadcast_to(K1, (batch, 3, 3)).copy()
-    if motion == "car":
-        yaw = np.deg2rad(rng.uniform(-max_angle_deg, max_angle_deg, batch))
-        R = so3.exp(np.stack([np.zeros(batch), yaw, np.zeros(batch)], -1))
-        t = np.stack([rng.normal(0, 0.02, batch), rng.normal(0, 0.02, batch), np.ones(batch)], -1)
-        t = translation_norm * t / np.linalg.norm(t, axis=-1, keepdims=True)
-    else:
-        angle = np.deg2rad(rng.uniform(0, max_angle_deg, batch))
-        R = so3.exp(angle[:, None] * _random_axes(rng, batch))
-        t = translation_norm * _random_axes(rng, batch) if motion == "random" else np.zeros((batch, 3))
-
+    R, t = _sample_motion(rng, batch, motion, max_angle_deg, translation_norm)
+    normals = None
     if structure == "plane":
         tilt = rng.uniform(-0.5, 0.5, (batch, 2))
         normals = np.concatenate([tilt, np.ones((batch, 1))], -1)
         normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
-        plane_distance = 0.5 * (min_depth + max_depth)
-
-    kpa = np.zeros((batch, num_points, 2))
-    kpb = np.zeros((batch, num_points, 2))
-    pts = np.zeros((batch, num_points, 3))
-    za = np.zeros((batch, num_points))
-    zb = np.zeros((batch, num_points))
-    for i in range(batch):
-        got = 0
-        while got < num_points:
-            m = 4 * num_points
-            uv = np.stack([rng.uniform(0, width - 1, m), rng.uniform(0, height - 1, m)], -1)
-            depth = rng.uniform(min_depth, max_depth, m)
-            ray = np.stack([(uv[:, 0] - K1[0, 2]) / focal, (uv[:, 1] - K1[1, 2]) / focal, np.ones(m)], -1)
-            if structure == "plane":
-                depth = plane_distance / (ray @ normals[i])
-            Xa = ray * depth[:, None]
-            Xb = (Xa - t[i]) @ R[i]  # R^T (X_a - t)
-            ok = Xb[:, 2] > 0.5
-            ub = focal * Xb[:, 0] / np.where(ok, Xb[:, 2], 1) + K1[0, 2]
-            vb = focal * Xb[:, 1] / np.where(ok, Xb[:, 2], 1) + K1[1, 2]
-            ok &= (ub >= 0) & (ub <= width - 1) & (vb >= 0) & (vb <= height - 1)
-            idx = np.nonzero(ok)[0][: num_points - got]
-            sl = slice(got, got + idx.size)
-            kpa[i, sl] = uv[idx]
-            kpb[i, sl] = np.stack([ub[idx], vb[idx]], -1)
-            pts[i, sl] = Xa[idx]
-            za[i, sl] = Xa[idx, 2]
-            zb[i, sl] = Xb[idx, 2]
-            got += idx.size
+    plane_distance = 0.5 * (min_depth + max_depth)
+    views = [
+        _points_in_both_views(rng, num_points, K1, R[i], t[i], (width, height), (min_depth, max_depth),
+                              None if normals is None else normals[i], plane_distance)
+        for i in range(batch)
+    ]
+    kpa, kpb, pts, za, zb = (np.stack(x) for x in zip(*views))
     if noise_px > 0:
         kpa = kpa + rng.normal(0, noise_px, kpa.shape)
         kpb = kpb + rng.normal(0, noise_px, kpb.shape)
@@ -148,3 +117,50 @@ def make_two_view_scenes(
             kpb[i, idx] = np.stack([rng.uniform(0, width - 1, n_out), rng.uniform(0, height - 1, n_out)], -1)
             inlier[i, idx] = False
     return TwoViewScenes(kpa, kpb, K, R, t, pts, za, zb, inlier)
+
+
+def _sample_motion(rng, batch, motion, max_angle_deg, translation_norm):
+    """``(R (B, 3, 3), t (B, 3))`` of :func:`make_two_view_scenes`' ``motion``."""
+    if motion == "car":
+        yaw = np.deg2rad(rng.uniform(-max_angle_deg, max_angle_deg, batch))
+        R = so3.exp(np.stack([np.zeros(batch), yaw, np.zeros(batch)], -1))
+        t = np.stack([rng.normal(0, 0.02, batch), rng.normal(0, 0.02, batch), np.ones(batch)], -1)
+        return R, translation_norm * t / np.linalg.norm(t, axis=-1, keepdims=True)
+    angle = np.deg2rad(rng.uniform(0, max_angle_deg, batch))
+    R = so3.exp(angle[:, None] * _random_axes(rng, batch))
+    t = translation_norm * _random_axes(rng, batch) if motion == "random" else np.zeros((batch, 3))
+    return R, t
+
+
+def _points_in_both_views(rng, num_points, K1, R, t, size, depth_range, normal, plane_distance):
+    """One scene's ``(kp_a (N, 2), kp_b (N, 2), X_a (N, 3), z_a (N,), z_b (N,))``: points drawn
+    (pixel uniform in image a, depth uniform in ``depth_range``, or on the plane
+    ``normal . X_a = plane_distance`` when ``normal`` is given) until N project into
+    image b (``size`` = (width, height)) at least 0.5 m in front of it."""
+    width, height = size
+    focal = K1[0, 0]
+    kpa, kpb = np.zeros((num_points, 2)), np.zeros((num_points, 2))
+    pts, za, zb = np.zeros((num_points, 3)), np.zeros(num_points), np.zeros(num_points)
+    got = 0
+    while got < num_points:
+        m = 4 * num_points
+        uv = np.stack([rng.uniform(0, width - 1, m), rng.uniform(0, height - 1, m)], -1)
+        depth = rng.uniform(depth_range[0], depth_range[1], m)
+        ray = np.stack([(uv[:, 0] - K1[0, 2]) / focal, (uv[:, 1] - K1[1, 2]) / focal, np.ones(m)], -1)
+        if normal is not None:
+            depth = plane_distance / (ray @ normal)
+        Xa = ray * depth[:, None]
+        Xb = (Xa - t) @ R  # R^T (X_a - t)
+        ok = Xb[:, 2] > 0.5
+        ub = focal * Xb[:, 0] / np.where(ok, Xb[:, 2], 1) + K1[0, 2]
+        vb = focal * Xb[:, 1] / np.where(ok, Xb[:, 2], 1) + K1[1, 2]
+        ok &= (ub >= 0) & (ub <= width - 1) & (vb >= 0) & (vb <= height - 1)
+        idx = np.nonzero(ok)[0][: num_points - got]
+        sl = slice(got, got + idx.size)
+        kpa[sl] = uv[idx]
+        kpb[sl] = np.stack([ub[idx], vb[idx]], -1)
+        pts[sl] = Xa[idx]
+        za[sl] = Xa[idx, 2]
+        zb[sl] = Xb[idx, 2]
+        got += idx.size
+    return kpa, kpb, pts, za, zb
