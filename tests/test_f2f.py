@@ -514,55 +514,93 @@ def test_argument_errors():
 
 
 # ----------------------------------------------------------------------------
-# optimistix's private state, relied on by raumvo_jax.f2f._solver.
+# The solver's pieces on optimistix's public API (raumvo_jax.f2f._solver), on a toy problem.
 
 
-def _field_names(obj):
-    import dataclasses
-
-    return {f.name for f in dataclasses.fields(obj)}
-
-
-def _require_fields(obj, names, where):
-    missing = sorted(set(names) - _field_names(obj))
-    if missing:
-        pytest.fail(
-            f"optimistix changed: {where} ({type(obj).__qualname__}) has no field(s) {missing}; "
-            f"raumvo_jax.f2f._solver reads or writes them (fields now: {sorted(_field_names(obj))}). "
-            "Adapt LevenbergMarquardt/TrustRegion or pin optimistix in pyproject.toml to the tested version."
-        )
+def _toy(y, args):
+    """Three residuals of two unknowns, non-zero at the minimum (as F2F's noisy cost)."""
+    del args
+    return jnp.stack([y[0] - 1.0, 2.0 * (y[1] + 0.5), y[0] * y[1] - 0.3])
 
 
-def test_optimistix_private_fields():
-    """The fields of optimistix's solver state that the F2F solver reads and writes, after one step."""
-    import inspect
+def _toy_solve(solver, y0, adjoint=None, max_steps=100):
+    import optimistix as optx
 
-    import equinox.internal as eqxi
+    adjoint = optx.ImplicitAdjoint() if adjoint is None else adjoint
+    return optx.least_squares(_toy, solver, y0, max_steps=max_steps, throw=False, adjoint=adjoint)
+
+
+def test_solver_is_optimistix_levenberg_marquardt_plus_the_rounding_floor():
+    """Without the floor (threshold -inf) the solver is optimistix's LM step for step; with an
+    infinite one every proposal is below the floor: one step, the start returned, successful."""
     import optimistix as optx
 
     from raumvo_jax.f2f import _solver
 
-    solver = _solver.LevenbergMarquardt(1e-5, 1e-5, stall_factor=4.0)
-    _require_fields(solver, ["rtol", "atol", "search", "descent", "stall_factor"], "LevenbergMarquardt")
-    assert solver.stall_factor == 4.0 and isinstance(solver.search, _solver.TrustRegion)
+    y0 = jnp.asarray([3.0, 2.0])
+    ours = _toy_solve(_solver.LevenbergMarquardt(1e-9, 1e-9, stall_factor=-np.inf), y0)
+    stock = _toy_solve(optx.LevenbergMarquardt(1e-9, 1e-9), y0)
+    assert ours.result == optx.RESULTS.successful and stock.result == optx.RESULTS.successful
+    assert int(ours.stats["num_steps"]) == int(stock.stats["num_steps"]) > 3
+    np.testing.assert_array_equal(np.asarray(ours.value), np.asarray(stock.value))
+    floor = _toy_solve(_solver.LevenbergMarquardt(1e-9, 1e-9, stall_factor=np.inf), y0)
+    assert floor.result == optx.RESULTS.successful and int(floor.stats["num_steps"]) == 1
+    np.testing.assert_array_equal(np.asarray(floor.value), np.asarray(y0))
+    # The floor's signal is a code the damped Newton step never returns (lineax has no such result).
+    assert _solver.AT_ROUNDING_FLOOR == optx.RESULTS.nonlinear_divergence
+    assert not hasattr(__import__("lineax").RESULTS, "nonlinear_divergence")
 
-    def fn(y, args):
-        return jnp.stack([y[0] - 1.0, 2.0 * (y[1] + 0.5), y[0] * y[1]]), None  # (residual, aux), as optimistix calls it
 
-    y0 = jnp.zeros(2)
-    f_struct = jax.ShapeDtypeStruct((3,), y0.dtype)
-    state = solver.init(fn, y0, None, {}, f_struct, None, frozenset())
-    y, state, _ = solver.step(fn, y0, None, {}, state, frozenset())
-    _require_fields(state, ["y_eval", "f_info", "terminate", "search_state"], "the Gauss-Newton solver state")
-    _require_fields(state.f_info, ["residual", "jac"], "state.f_info")
-    _require_fields(state.search_state, ["step_size"], "the trust-region state")
-    assert callable(getattr(state.f_info.jac, "mv", None)), "optimistix changed: state.f_info.jac has no .mv"
-    assert state.search_state.step_size.dtype == y0.dtype
-    assert state.terminate.shape == () and state.y_eval.shape == y.shape
-    params = list(inspect.signature(optx.AbstractAdjoint.apply).parameters)
-    assert params == ["self", "primal_fn", "rewrite_fn", "inputs", "tags"], f"optimistix changed: AbstractAdjoint.apply{params}"
-    assert "kind" in inspect.signature(eqxi.while_loop).parameters, "equinox changed: equinox.internal.while_loop has no 'kind'"
-    assert hasattr(optx.RESULTS, "nonlinear_max_steps_reached"), "optimistix changed: RESULTS.nonlinear_max_steps_reached"
+def test_float32_solve_stays_float32_and_stops_at_the_rounding_floor():
+    """float32 under x64: the trust region's state follows y's dtype (else lineax raises), and the
+    default floor ends the solve in fewer steps than the Cauchy test alone, at a loss as low
+    (to 1e-4) as the unstopped solve's."""
+    import optimistix as optx
+
+    from raumvo_jax.f2f import _solver
+
+    y0 = jnp.asarray([3.0, 2.0], jnp.float32)
+    with_floor = _toy_solve(_solver.LevenbergMarquardt(1e-12, 1e-12), y0)
+    without = _toy_solve(_solver.LevenbergMarquardt(1e-12, 1e-12, stall_factor=-np.inf), y0)
+    assert with_floor.value.dtype == jnp.float32 and with_floor.result == optx.RESULTS.successful
+    assert int(with_floor.stats["num_steps"]) < int(without.stats["num_steps"])
+    loss = lambda sol: float(jnp.sum(_toy(sol.value, None).astype(jnp.float64) ** 2))  # noqa: E731
+    assert loss(with_floor) <= loss(without) * (1 + 1e-4), (loss(with_floor), loss(without))
+
+
+def test_unrolled_adjoint_equals_optimistix_checkpointed_adjoint():
+    """The bounded scan differentiates the same iterates as optx.RecursiveCheckpointAdjoint,
+    vmapped with members stopping at different steps (and truncated at max_steps)."""
+    import optimistix as optx
+
+    from raumvo_jax.f2f import _solver
+
+    def value(adjoint, max_steps):
+        def one(y0):
+            sol = _toy_solve(_solver.LevenbergMarquardt(1e-9, 1e-9), y0, adjoint, max_steps)
+            return jnp.sum(sol.value * jnp.asarray([1.0, -2.0])), sol.stats["num_steps"]
+
+        return jax.jit(jax.vmap(jax.value_and_grad(one, has_aux=True)))
+
+    y0 = jnp.asarray([[3.0, 2.0], [1.5, 0.0], [-2.0, 4.0]])
+    for max_steps in (3, 40):
+        (v_u, n_u), g_u = value(_solver.UnrolledAdjoint(), max_steps)(y0)
+        (v_c, n_c), g_c = value(optx.RecursiveCheckpointAdjoint(), max_steps)(y0)
+        np.testing.assert_array_equal(np.asarray(n_u), np.asarray(n_c))
+        np.testing.assert_array_equal(np.asarray(v_u), np.asarray(v_c))
+        np.testing.assert_allclose(np.asarray(g_u), np.asarray(g_c), rtol=1e-12, atol=1e-15)
+        assert np.any(np.abs(np.asarray(g_u)) > 1e-3)
+    assert len(set(np.asarray(n_u).tolist())) > 1, n_u  # members stopped at different steps
+
+
+def test_solver_module_uses_no_private_optimistix_or_equinox():
+    import inspect
+
+    from raumvo_jax.f2f import _solver
+
+    source = inspect.getsource(_solver)
+    for private in ("equinox.internal", "eqxi", "optimistix._", "optx._", "tree_at"):
+        assert private not in source, private
 
 
 # ----------------------------------------------------------------------------

@@ -2,30 +2,30 @@
 
 One LM solve (:func:`lm_solve`) minimises ``|L^T vec([t]_x R)|^2`` (see
 ``raumvo_jax.f2f._cost``) in the 5-dimensional chart around ``(R0, t0)``.
-optimistix's solver is used with three changes, each a small class here:
+The solver is built the way optimistix documents for new solvers: a subclass of
+``optx.AbstractGaussNewton`` that picks a search and a descent. Its pieces, each a
+small class here on optimistix's public API only:
 
-- :class:`LevenbergMarquardt`: one more, scale-free stop (the rounding floor),
-  its threshold ``stall_factor`` a field;
-- :class:`TrustRegion`: the trust region's step size in the dtype of ``y``;
-- :class:`UnrolledAdjoint`: reverse mode through the iterates as a bounded loop.
-
-The first and second read and write fields of optimistix's private solver
-state (``y_eval``, ``f_info.residual``, ``f_info.jac``, ``terminate``,
-``step_size``); tests/test_f2f.py::test_optimistix_private_fields checks that
-they still exist, and pyproject.toml pins optimistix and equinox to the tested
-range.
+- :class:`LevenbergMarquardt`: the solver (optimistix's LM with the two pieces
+  below); its ``terminate`` ends the solve at the rounding floor;
+- :class:`RoundingFloorDescent`: optimistix's damped Newton step, and the
+  rounding-floor test on the step it proposes (threshold ``stall_factor``);
+- :class:`TrustRegion`: the trust region's state in the dtype of ``y``;
+- :class:`UnrolledAdjoint`: reverse mode through the iterates as a bounded loop
+  (:func:`bounded_while_loop`, ``lax.scan``).
 """
 
 from __future__ import annotations
 
-import functools
+from collections.abc import Callable
+from typing import Any
 
 import equinox as eqx
-import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
 
 from raumvo_jax.f2f import _cost
 from raumvo_jax.geometry import so3
@@ -33,7 +33,7 @@ from raumvo_jax.geometry import so3
 ADJOINTS = ("implicit", "unrolled", "stop")
 # Initial LM damping relative to the mean diagonal of J^T J (see lm_solve).
 LAMBDA_0 = 1e-4
-# The rounding-floor stop (see LevenbergMarquardt): the step LM proposes next is
+# The rounding-floor stop (see RoundingFloorDescent): the step LM proposes next is
 # predicted to lower the loss by less than stall_factor * eps * loss. The plain
 # solve uses 16, about 3x the rounding noise of the loss (successive losses near
 # the minimum differ by ~5 eps * loss); the robust (IRLS) rounds keep 4, the value
@@ -41,6 +41,12 @@ LAMBDA_0 = 1e-4
 # rounds depends on how far each round converges). docs/notes/issue-4.md.
 STALL_FACTOR = 16.0
 STALL_FACTOR_ROBUST = 4.0
+# How the descent tells the solver that the rounding floor is reached: a step's
+# result is the one channel optimistix gives a descent, and its loop stops on any
+# result but ``successful``. The code is one the damped Newton step never returns
+# (its results are lineax's linear-solve codes; this one is optimistix's own), and
+# LevenbergMarquardt.terminate turns it back into a successful stop.
+AT_ROUNDING_FLOOR = optx.RESULTS.nonlinear_divergence
 
 
 def tolerances(dtype, rtol, atol):
@@ -50,73 +56,157 @@ def tolerances(dtype, rtol, atol):
 
 
 class TrustRegion(optx.ClassicalTrustRegion):
-    """optimistix's trust region with its step size in the dtype of y.
+    """optimistix's trust region with its state (the step size) in the dtype of y.
 
     The stock one starts from ``jnp.array(1.0)``, which is float64 under
     ``jax_enable_x64`` and promotes the damped float32 system to float64
-    (lineax then rejects the mismatched structures).
+    (lineax then rejects the mismatched structures). Every floating leaf of the
+    state is cast, so no field of it is named here.
     """
 
     def init(self, y, f_info_struct):
         state = super().init(y, f_info_struct)
-        return eqx.tree_at(lambda st: st.step_size, state, state.step_size.astype(y.dtype))
+        return jax.tree_util.tree_map(lambda x: x.astype(y.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, state)
 
 
-class UnrolledAdjoint(optx.AbstractAdjoint):
-    """Reverse mode through the LM iterates, as a bounded loop (nested scans).
+class _FloorState(eqx.Module):
+    """RoundingFloorDescent's state: the damped Newton descent's own (opaque here) and
+    the last accepted iterate ``y`` with its residuals and Jacobian ``f_info``."""
 
-    The same derivative as ``optx.RecursiveCheckpointAdjoint`` (both
-    differentiate the iterates), but equinox's ``kind="bounded"`` loop lowers
-    to ``lax.scan`` with the steps past termination skipped, whose reverse mode
-    compiles faster than the online-checkpointed loop (docs/notes/issue-14-f2f.md).
-    The solve's state is a few dozen scalars, so storing every step costs little.
-    """
-
-    def apply(self, primal_fn, rewrite_fn, inputs, tags):
-        del rewrite_fn, tags
-        return primal_fn(inputs + (functools.partial(eqxi.while_loop, kind="bounded"),))
+    damped: Any
+    y: Float[Array, " 5"]
+    f_info: optx.FunctionInfo.ResidualJac
 
 
-class LevenbergMarquardt(optx.LevenbergMarquardt):
-    """optimistix's LM (with :class:`TrustRegion`) and one more, scale-free stop: the rounding floor.
+class RoundingFloorDescent(optx.AbstractDescent):
+    """optimistix's damped Newton (LM) step, and one more, scale-free stop: the rounding floor.
 
     optimistix stops when an *accepted* step is small in both y and f (Cauchy).
     Near the minimum of this problem in float32 the loss differences of the
     proposed steps are rounding noise: the trust region rejects them at random,
     shrinks the step by 4x each time and accepts one only by luck, so a solve
     can spend most of its steps on that plateau. Here the solve also stops when
-    the step LM proposes next is predicted (Gauss-Newton model,
-    ``0.5 (|f|^2 - |J dy + f|^2)``) to lower the loss by less than
-    ``stall_factor * eps * loss``: below the rounding noise of the loss no step
-    can make a measurable decrease, and the last accepted iterate is returned.
-    In float64 with quadratic convergence the Cauchy test fires first (the step
-    jumps from far above the floor to far below it).
+    the step proposed next (``dy = (y + step) - y``, the move the solver will
+    make) is predicted by the Gauss-Newton model ``0.5 (|f|^2 - |J dy + f|^2)``
+    to lower the loss by less than ``stall_factor * eps * loss``: below the
+    rounding noise of the loss no step can make a measurable decrease, and the
+    last accepted iterate is returned. In float64 with quadratic convergence the
+    Cauchy test fires first (the step jumps from far above the floor to far
+    below it). The stop is reported as the step's result
+    (:data:`AT_ROUNDING_FLOOR`), which :class:`LevenbergMarquardt` turns into
+    a successful end; a failed linear solve keeps its own result.
 
-    stall_factor: the threshold in units of ``eps * loss`` (dimensionless);
-    a field, as optimistix's ``rtol`` and ``atol``.
+    stall_factor: the threshold in units of ``eps * loss`` (dimensionless).
     """
 
     stall_factor: float
+    damped: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=lx.QR())
 
-    def __init__(self, rtol: float, atol: float, stall_factor: float = STALL_FACTOR):
-        super().__init__(rtol=rtol, atol=atol)
-        self.search = TrustRegion()
-        self.stall_factor = stall_factor
+    def init(self, y, f_info_struct):
+        def zeros(x):
+            return jnp.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct) else x
 
-    def step(self, fn, y, args, options, state, tags):
-        # After super().step, y is the last accepted iterate, state.f_info its
-        # residual and Jacobian, and state.y_eval the next proposed point.
-        y, state, aux = super().step(fn, y, args, options, state, tags)
+        return _FloorState(self.damped.init(y, f_info_struct), y, jax.tree_util.tree_map(zeros, f_info_struct))
+
+    def query(self, y, f_info, state):
+        return _FloorState(self.damped.query(y, f_info, state.damped), y, f_info)
+
+    def step(self, step_size, state):
+        y_diff, result = self.damped.step(step_size, state.damped)
         f = state.f_info.residual
-        dy = state.y_eval - y
-        jdy = state.f_info.jac.mv(dy)
+        jdy = state.f_info.jac.mv((state.y + y_diff) - state.y)
         predicted = -jnp.sum(f * jdy) - 0.5 * jnp.sum(jdy * jdy)  # = 0.5 (|f|^2 - |f + J dy|^2)
         loss = 0.5 * jnp.sum(f * f)
-        stalled = predicted <= self.stall_factor * jnp.finfo(f.dtype).eps * loss
-        return y, eqx.tree_at(lambda st: st.terminate, state, state.terminate | stalled), aux
+        floor = (predicted <= self.stall_factor * jnp.finfo(f.dtype).eps * loss) & (result == optx.RESULTS.successful)
+        return y_diff, optx.RESULTS.where(floor, AT_ROUNDING_FLOOR, result)
 
 
-def lm_solve(A_normalised, R0, y0, adjoint, max_steps, rtol, atol, plain=False):
+def _quiet(**values):
+    del values
+
+
+class LevenbergMarquardt(optx.AbstractGaussNewton):
+    """optimistix's Levenberg-Marquardt (damped Newton steps in a classical trust
+    region, QR linear solves, max-norm Cauchy test) with :class:`RoundingFloorDescent`
+    and :class:`TrustRegion`; it also ends, successfully, at the rounding floor.
+
+    rtol, atol: the Cauchy test's tolerances; stall_factor: the rounding floor's
+    threshold (see :class:`RoundingFloorDescent`).
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable
+    descent: RoundingFloorDescent
+    search: TrustRegion
+    verbose: Callable[..., None]
+
+    def __init__(self, rtol: float, atol: float, stall_factor: float = STALL_FACTOR):
+        self.rtol = rtol
+        self.atol = atol
+        self.norm = optx.max_norm
+        self.descent = RoundingFloorDescent(stall_factor)
+        self.search = TrustRegion()
+        self.verbose = _quiet
+
+    def terminate(self, fn, y, args, options, state, tags):
+        terminate, result = super().terminate(fn, y, args, options, state, tags)
+        floor = result == AT_ROUNDING_FLOOR
+        return terminate | floor, optx.RESULTS.where(floor, optx.RESULTS.successful, result)
+
+
+@jax.custom_batching.custom_vmap
+def _any_in_batch(flag):
+    """``flag`` itself; under vmap: whether it is True for any member of the batch (unbatched)."""
+    return flag
+
+
+@_any_in_batch.def_vmap
+def _any_in_batch_vmap(axis_size, in_batched, flag):
+    del axis_size
+    return (_any_in_batch(jnp.any(flag, axis=0)) if in_batched[0] else flag), False
+
+
+def bounded_while_loop(cond_fun, body_fun, init_val, *, max_steps: int):
+    """``lax.while_loop`` of at most ``max_steps`` steps as a ``lax.scan``: reverse-mode differentiable.
+
+    Each scan step runs ``body_fun`` under ``lax.cond``. Under vmap every member
+    keeps its carry once its own ``cond_fun`` is False, and the step is skipped
+    (the cond stays a cond) once that holds for the whole batch, so a batch
+    that converges in 5 of 20 steps pays for about 5 (forward and reverse).
+    """
+
+    def guarded_step(carry, _):
+        running = cond_fun(carry)
+
+        def advance(c):
+            return jax.tree_util.tree_map(lambda new, old: jnp.where(running, new, old), body_fun(c), c)
+
+        return jax.lax.cond(_any_in_batch(running), advance, lambda c: c, carry), None
+
+    return jax.lax.scan(guarded_step, init_val, length=max_steps)[0]
+
+
+class UnrolledAdjoint(optx.AbstractAdjoint):
+    """Reverse mode through the LM iterates, as a bounded loop (:func:`bounded_while_loop`).
+
+    The same derivative as ``optx.RecursiveCheckpointAdjoint`` (both
+    differentiate the iterates), but the scan stores every step instead of
+    recomputing from checkpoints, and its reverse mode compiles faster
+    (docs/notes/issue-14-f2f.md). The solve's state is a few dozen scalars, so
+    storing every step costs little. optimistix hands an adjoint the solve as
+    ``primal_fn(inputs + (while_loop,))``, as its own adjoints do.
+    """
+
+    def apply(self, primal_fn, rewrite_fn, inputs, tags):
+        del rewrite_fn, tags
+        return primal_fn(inputs + (bounded_while_loop,))
+
+
+def lm_solve(
+    A_normalised: Float[Array, "9 9"], R0: Float[Array, "3 3"], y0: Float[Array, " 5"], adjoint: str, max_steps: int,
+    rtol: float, atol: float, plain: bool = False,
+) -> tuple[Float[Array, "3 3"], Float[Array, " 3"], Bool[Array, ""], Int[Array, ""]]:
     """One LM solve on the compact residuals from chart origin R0 -> (R (3, 3), t (3,), ok, steps).
 
     A_normalised: (9, 9) epipolar moment divided by the total weight; R0: (3, 3)
