@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Bool, Float
 
 from raumvo_jax.geometry import camera, se3
 from raumvo_jax.geometry._checks import check_trailing
@@ -21,7 +21,8 @@ from raumvo_jax.geometry._checks import check_trailing
 __all__ = ["bilinear_sample", "inverse_warp", "Warp", "view_synthesis_error"]
 
 
-def bilinear_sample(image, pixels, padding: str = "border"):
+def bilinear_sample(image: Float[Array, "B H W C"], pixels: Float[Array, "B h w 2"], padding: str = "border",
+                    ) -> tuple[Float[Array, "B h w C"], Bool[Array, "B h w 1"]]:
     """Sample an NHWC image at continuous pixel coordinates.
 
     image: (B, H, W, C); pixels: (B, h, w, 2) as ``(u, v)`` = (column, row).
@@ -83,14 +84,16 @@ class Warp(NamedTuple):
     pixels: (B, H, W, 2) where each target pixel lands in the source image.
     """
 
-    image: jax.Array
-    valid: jax.Array
-    computed_depth: jax.Array
-    projected_depth: jax.Array | None
-    pixels: jax.Array
+    image: Float[Array, "B H W C"]
+    valid: Bool[Array, "B H W 1"]
+    computed_depth: Float[Array, "B H W 1"]
+    projected_depth: Float[Array, "B H W 1"] | None
+    pixels: Float[Array, "B H W 2"]
 
 
-def inverse_warp(source_image, target_depth, T_source_target, K, source_depth=None, padding: str = "border",
+def inverse_warp(source_image: Float[Array, "B H W C"], target_depth: Float[Array, "B H W 1"],
+                 T_source_target: Float[Array, "B 4 4"], K: Float[Array, "B 3 3"],
+                 source_depth: Float[Array, "B H W 1"] | None = None, padding: str = "border",
                  min_depth: float = 1e-3) -> Warp:
     """Synthesize the target view from a source image.
 
@@ -132,7 +135,10 @@ def inverse_warp(source_image, target_depth, T_source_target, K, source_depth=No
     return Warp(image=image, valid=valid, computed_depth=computed_depth, projected_depth=projected, pixels=pixels)
 
 
-def view_synthesis_error(target_image, target_depth, source_image, source_depth, T_source_target, K):
+def view_synthesis_error(target_image: Float[np.ndarray, "H W 3"], target_depth: Float[np.ndarray, "H W"],
+                         source_image: Float[np.ndarray, "H W 3"], source_depth: Float[np.ndarray, "H W"],
+                         T_source_target: Float[np.ndarray, "4 4"], K: Float[np.ndarray, "3 3"],
+                         ) -> tuple[Float[np.ndarray, "H W"], Bool[np.ndarray, "H W"], Bool[np.ndarray, "H W"]]:
     """Warp a source frame into the target with exact depth and pose, and compare.
 
     The synthetic world's correctness check: with ground truth everything, the synthesized

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from jaxtyping import ArrayLike, Float, Shaped
+
 from raumvo_jax.geometry import camera
 from raumvo_jax.geometry._checks import check_trailing, namespace
 
 __all__ = ["bearings_from_matches", "weights_from_confidence"]
 
 
-def bearings_from_matches(keypoints, K):
+def bearings_from_matches(keypoints: Float[ArrayLike, "B N 2"], K: Float[ArrayLike, "B 3 3"]) -> Float[ArrayLike, "B N 3"]:
     """Unit bearing vectors ``normalize(K^-1 [u, v, 1])`` of matched keypoints.
 
     keypoints: (B, N, 2) pixels ``(u, v)`` (pixel centres at integers, see
@@ -21,7 +23,7 @@ def bearings_from_matches(keypoints, K):
     return camera.bearings_from_pixels(keypoints, K, normalize=True)
 
 
-def weights_from_confidence(confidence, threshold: float = 0.9):
+def weights_from_confidence(confidence: Shaped[ArrayLike, "*batch N"], threshold: float = 0.9) -> Float[ArrayLike, "*batch N"]:
     """Binary match weights: 1 where ``confidence > threshold`` (the paper's 0.9), else 0.
 
     confidence: (..., N) in [0, 1], padding given confidence 0 -> weights of

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import jax
+from jaxtyping import ArrayLike, Float
 
 from raumvo_jax.f2f._bearings import bearings_from_matches
 from raumvo_jax.f2f._result import F2FResult
@@ -20,8 +21,10 @@ def check_robust(robust) -> None:
         raise ValueError(f"F2F robust mode must be None or one of {ROBUST_MODES}, got {robust!r}")
 
 
-def solve_matches(keypoints_a, keypoints_b, weights, K, R_init, *, adjoint: str = "stop", max_steps: int = 50,
-                  min_matches: int = 8, robust: str | None = None) -> F2FResult:
+def solve_matches(keypoints_a: Float[ArrayLike, "B M 2"], keypoints_b: Float[ArrayLike, "B M 2"],
+                  weights: Float[ArrayLike, "B M"], K: Float[ArrayLike, "B 3 3"], R_init: Float[ArrayLike, "B 3 3"],
+                  *, adjoint: str = "stop", max_steps: int = 50, min_matches: int = 8,
+                  robust: str | None = None) -> F2FResult:
     """F2F on padded pixel matches of B pairs: the rotation ``R_a_b`` of each pair.
 
     keypoints_a, keypoints_b: (B, M, 2) pixels ``(u, v)`` of the same image size, padded to M

@@ -6,6 +6,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
 
 from raumvo_jax.f2f import _cost
 from raumvo_jax.geometry import so3
@@ -52,16 +53,16 @@ class F2FResult(NamedTuple):
     num_valid: (B,) int32 matches with finite, non-zero bearings and weight > 0.
     """
 
-    rotation: jax.Array
-    log_rotation: jax.Array
-    translation: jax.Array
-    min_eigenvalue: jax.Array
-    eigenvalue_ratio: jax.Array
-    num_steps: jax.Array
-    success: jax.Array
-    rotation_valid: jax.Array
-    translation_valid: jax.Array
-    num_valid: jax.Array
+    rotation: Float[Array, "B 3 3"]
+    log_rotation: Float[Array, "B 3"]
+    translation: Float[Array, "B 3"]
+    min_eigenvalue: Float[Array, " B"]
+    eigenvalue_ratio: Float[Array, " B"]
+    num_steps: Int[Array, " B"]
+    success: Bool[Array, " B"]
+    rotation_valid: Bool[Array, " B"]
+    translation_valid: Bool[Array, " B"]
+    num_valid: Int[Array, " B"]
 
 
 def pair_result(fa, fb, A_final, w_final, R, t, ok, steps, *, num_valid, start_finite, min_matches, max_ratio):

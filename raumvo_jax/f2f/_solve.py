@@ -13,6 +13,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import ArrayLike, Float
 
 from raumvo_jax.f2f import _cost, _inputs, _result, _robust, _solver
 from raumvo_jax.f2f._result import F2FResult
@@ -45,10 +46,10 @@ def _solve_pair(fa, fb, w, R_init, *, adjoint, max_steps, robust, rtol, atol, mi
 
 
 def solve_f2f(
-    bearings_a,
-    bearings_b,
-    R_init,
-    weights=None,
+    bearings_a: Float[ArrayLike, "B N 3"],
+    bearings_b: Float[ArrayLike, "B N 3"],
+    R_init: Float[ArrayLike, "B 3 3"],
+    weights: Float[ArrayLike, "B N"] | None = None,
     *,
     adjoint: str = "implicit",
     max_steps: int = 50,
@@ -89,7 +90,10 @@ def solve_f2f(
         ``"cauchy"``, ``"biweight"`` (IRLS from the plain solution),
         ``"consensus"`` (8-point consensus, then biweight IRLS on the Sampson
         error: the mode for outliers) or a :class:`Robust`.
-      rtol, atol: LM tolerances; default 1e-5 in float32, 1e-9 in float64.
+      rtol, atol: LM tolerances (optimistix's Cauchy test on the last accepted step);
+        default 1e-5 in float32, 1e-7 in float64. The solve also ends at the rounding
+        floor (``raumvo_jax.f2f._solver.RoundingFloorDescent``), so in float64 a tighter
+        tolerance rarely changes the result (docs/notes/issue-21-f2f.md).
       min_matches: matches with weight > 0 needed for a valid solve.
       max_eigenvalue_ratio: ``translation_valid`` needs the ratio of the two
         smallest eigenvalues of ``M`` below this.

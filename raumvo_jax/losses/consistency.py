@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
 
 __all__ = ["depth_consistency_loss"]
 
 
-def depth_consistency_loss(computed_depth, projected_depth, valid):
+def depth_consistency_loss(computed_depth: Float[Array, "*batch H W 1"], projected_depth: Float[Array, "*batch H W 1"],
+                           valid: Bool[Array, "*batch H W 1"]) -> Float[Array, ""]:
     """Mean over valid pixels of ``|D_ab - D_b| / (D_ab + D_b)``.
 
     computed_depth: (..., H, W, 1) depth of each target point in the source

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Float, PRNGKeyArray
 
 __all__ = ["ssim_dissimilarity", "reprojection_error", "photometric_loss"]
 
@@ -151,7 +152,7 @@ _ssim_dissimilarity_nhwc.defvjp(_ssim_dissimilarity_fwd, _ssim_dissimilarity_bwd
 _ssim_dissimilarity_nhwc = jax.jit(_ssim_dissimilarity_nhwc)
 
 
-def ssim_dissimilarity(x, y):
+def ssim_dissimilarity(x: Float[Array, "B H W C"], y: Float[Array, "B H W C"]) -> Float[Array, "B H W C"]:
     """Monodepth2's ``SSIM`` module: ``clip((1 - SSIM(x, y)) / 2, 0, 1)`` per pixel and channel.
 
     x, y: (B, H, W, C) with H, W >= 2 -> (B, H, W, C). Differentiable in both
@@ -167,15 +168,18 @@ def ssim_dissimilarity(x, y):
     return _ssim_dissimilarity_nhwc(x, y)
 
 
-def reprojection_error(predicted, target, ssim_weight: float = 0.85):
+def reprojection_error(predicted: Float[Array, "B H W C"], target: Float[Array, "B H W C"],
+                       ssim_weight: float = 0.85) -> Float[Array, "B H W 1"]:
     """Per-pixel photometric error (B, H, W, 1) between two (B, H, W, C) images."""
     l1 = jnp.mean(jnp.abs(target - predicted), axis=-1, keepdims=True)
     ssim = jnp.mean(ssim_dissimilarity(predicted, target), axis=-1, keepdims=True)
     return ssim_weight * ssim + (1 - ssim_weight) * l1
 
 
-def photometric_loss(warped_sources, target, sources=None, *, ssim_weight: float = 0.85, automask: bool = False,
-                     rng=None):
+def photometric_loss(warped_sources: Float[Array, "S B H W C"], target: Float[Array, "B H W C"],
+                     sources: Float[Array, "S B H W C"] | None = None, *, ssim_weight: float = 0.85,
+                     automask: bool = False, rng: PRNGKeyArray | None = None,
+                     ) -> tuple[Float[Array, ""], Float[Array, "B H W 1"], Float[Array, "B H W 1"]]:
     """Minimum reprojection loss over source views.
 
     warped_sources: (S, B, H, W, C) each source view synthesised into the

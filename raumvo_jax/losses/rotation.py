@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
 
 __all__ = ["rotation_loss"]
 
 
-def rotation_loss(omega_network, omega_f2f, success, *, stop_target: bool = True):
+def rotation_loss(omega_network: Float[Array, "*pairs 3"], omega_f2f: Float[Array, "*pairs 3"],
+                  success: Bool[Array, "*pairs"], *, stop_target: bool = True) -> Float[Array, ""]:
     """``sum_pairs success * |omega_f2f - omega_network|_1 / max(sum success, 1)``.
 
     omega_network: (..., 3) the pose network's rotation vectors (radians);

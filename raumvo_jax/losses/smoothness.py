@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jaxtyping import Array, Float
 
 __all__ = ["smoothness_loss"]
 
 
-def smoothness_loss(disparity, image):
+def smoothness_loss(disparity: Float[Array, "B H W 1"], image: Float[Array, "B H W C"]) -> Float[Array, ""]:
     """``mean |dx d*| exp(-|dx I|) + mean |dy d*| exp(-|dy I|)`` with ``d* = d / mean(d)``.
 
     disparity: (B, H, W, 1); image: (B, H, W, C) the target frame in [0, 1];

@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from raumvo_jax.geometry import se3
 from raumvo_jax.losses.consistency import depth_consistency_loss
@@ -28,7 +29,7 @@ __all__ = ["triplet_losses", "total_loss", "source_poses", "LOSS_TERMS"]
 LOSS_TERMS = ("photometric", "smoothness", "consistency", "rotation")
 
 
-def source_poses(pose_vectors):
+def source_poses(pose_vectors: Float[Array, "B 2 6"]) -> Float[Array, "2 B 4 4"]:
     """``T_source_target`` (2, B, 4, 4) for sources (t-1, t+1) from pose vectors (B, 2, 6)."""
     if pose_vectors.ndim != 3 or pose_vectors.shape[1:] != (2, 6):
         raise ValueError(f"source_poses: 'pose_vectors' must have shape (B, 2, 6), got {tuple(pose_vectors.shape)}")
@@ -37,9 +38,12 @@ def source_poses(pose_vectors):
     return jnp.stack([T_prev_t, T_next_t])
 
 
-def triplet_losses(images, target_disparity, target_depth, pose_vectors, K, *, source_depths=None,
-                   omega_f2f=None, f2f_success=None, stop_f2f: bool = True, ssim_weight: float = 0.85,
-                   automask: bool = False, rng=None):
+def triplet_losses(images: Float[Array, "B 3 H W C"], target_disparity: Float[Array, "B H W 1"],
+                   target_depth: Float[Array, "B H W 1"], pose_vectors: Float[Array, "B 2 6"],
+                   K: Float[Array, "B 3 3"], *, source_depths: Float[Array, "B 2 H W 1"] | None = None,
+                   omega_f2f: Float[Array, "B 2 3"] | None = None, f2f_success: Bool[Array, "B 2"] | None = None,
+                   stop_f2f: bool = True, ssim_weight: float = 0.85, automask: bool = False,
+                   rng: PRNGKeyArray | None = None) -> dict[str, Float[Array, ""]]:
     """Loss terms of B triplets.
 
     images: (B, 3, H, W, 3) frames (t-1, t, t+1) in [0, 1] (un-augmented);
@@ -88,7 +92,7 @@ def triplet_losses(images, target_disparity, target_depth, pose_vectors, K, *, s
     return terms
 
 
-def total_loss(terms: Mapping, weights: Mapping[str, float]):
+def total_loss(terms: Mapping[str, Float[Array, ""]], weights: Mapping[str, float]) -> Float[Array, ""] | float:
     """``sum_k weights[k] * terms[k]`` over the terms with a nonzero weight.
 
     A weighted term missing from ``terms`` is an error (its inputs were not
