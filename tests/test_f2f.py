@@ -570,7 +570,7 @@ def test_float32_solve_stays_float32_and_stops_at_the_rounding_floor():
 
 def test_unrolled_adjoint_equals_optimistix_checkpointed_adjoint():
     """The bounded scan differentiates the same iterates as optx.RecursiveCheckpointAdjoint,
-    vmapped with members stopping at different steps (and truncated at max_steps)."""
+    vmapped with members stopping at different steps, truncated (3 steps) and converged (40)."""
     import optimistix as optx
 
     from raumvo_jax.f2f import _solver
@@ -589,7 +589,8 @@ def test_unrolled_adjoint_equals_optimistix_checkpointed_adjoint():
         np.testing.assert_array_equal(np.asarray(n_u), np.asarray(n_c))
         np.testing.assert_array_equal(np.asarray(v_u), np.asarray(v_c))
         np.testing.assert_allclose(np.asarray(g_u), np.asarray(g_c), rtol=1e-12, atol=1e-15)
-        assert np.any(np.abs(np.asarray(g_u)) > 1e-3)
+        # Truncated, the iterate depends on the start; converged, it does not (the minimiser's).
+        assert np.max(np.abs(np.asarray(g_u))) > 1e-3 if max_steps == 3 else np.max(np.abs(np.asarray(g_u))) < 1e-8
     assert len(set(np.asarray(n_u).tolist())) > 1, n_u  # members stopped at different steps
 
 
