@@ -29,6 +29,7 @@ import tempfile
 import numpy as np
 
 from raumvo_jax._errors import UserError
+from raumvo_jax._paths import check_outputs, sequence_names
 from raumvo_jax.eval import depth as D
 
 SCALINGS_REPORTED = ("median", "sequence_median")
@@ -101,7 +102,7 @@ def _sources(args) -> list[tuple]:
         # depth needs no intrinsics: the unit matrix only satisfies the reader
         seqs = [data.open_image_folder(args.images, (1.0, 1.0, 0.0, 0.0), min_frames=1)]
     else:
-        names = args.seqs or ["09", "10"]
+        names = sequence_names(args.seqs or ["09", "10"])
         if args.gt is not None and len(names) != 1:
             raise UserError(f"--gt holds the depths of one sequence; give one --seqs, not {len(names)}")
         seqs = [data.open_kitti_sequence(args.data, name, min_frames=1) for name in names]
@@ -142,6 +143,8 @@ def run(args) -> int:
     names = [seq.name for seq, _ in sources]
     if len(set(names)) != len(names):
         raise UserError(f"sequences given twice: {' '.join(names)}")
+    check_outputs({"--out": args.out}, {"--data": args.data, "--images": args.images, "--gt": args.gt,
+                                        "--checkpoint": args.checkpoint}, replaced=[os.path.join(args.out, n) for n in names])
     from raumvo_jax.train.model import load_model_for_command
 
     model = load_model_for_command(args.checkpoint, args.which, depth_for="")

@@ -18,6 +18,7 @@ import os
 
 from raumvo_jax import odometry
 from raumvo_jax._errors import UserError
+from raumvo_jax._paths import check_outputs, sequence_names
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -66,7 +67,7 @@ def _open_sources(args):
     if args.intrinsics is not None:
         raise UserError("--intrinsics belongs to --images; --data reads calib.txt")
     out = []
-    for name in args.seqs or ["09", "10"]:
+    for name in sequence_names(args.seqs or ["09", "10"]):
         seq = data.open_kitti_sequence(args.data, name, stride=args.stride)
         odometry.check_sequence_for_odometry(seq)
         out.append((seq, os.path.join(args.matches or os.path.join(args.data, "matches"), f"{name}.npz")))
@@ -80,6 +81,8 @@ def run(args) -> int:
     if args.stride < 1:
         raise UserError(f"--stride must be >= 1, got {args.stride}")
     odometry.check_estimators(settings)
+    check_outputs({"--out": args.out}, {"--data": args.data, "--images": args.images, "--matches": args.matches,
+                                        "--checkpoint": args.checkpoint})
     sources = _open_sources(args)  # every sequence checked before the model is loaded
 
     needs_matches = args.mode in odometry.MODES_NEEDING_MATCHES
@@ -89,7 +92,7 @@ def run(args) -> int:
 
         for seq, path in sources:
             if os.path.exists(path):
-                caches[seq.name] = load_match_cache(path)
+                caches[seq.name] = load_match_cache(path, sequence=seq)  # a stale cache is refused
             elif args.matcher is None:
                 raise UserError(odometry.missing_matches_message(seq.name, args.data) + f" (looked for {path})")
 

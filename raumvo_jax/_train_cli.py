@@ -44,6 +44,10 @@ def run(args) -> int:
     from raumvo_jax.train.loop import plot_run
 
     config = configs.load(args.config, args.overrides)
+    from raumvo_jax._paths import check_outputs
+
+    check_outputs({"--workdir": args.workdir}, {"--data": args.data, "config data.matches": config.data.matches,
+                                                "--config": args.config if args.config.endswith(".py") else None})
     if args.distributed:
         distributed.initialize()
     summary = train_evaluated(config, args.data, args.workdir, overwrite=args.overwrite,

@@ -33,6 +33,7 @@ import numpy as np
 
 from raumvo_jax._atomic import atomic_write_json, atomic_write_text
 from raumvo_jax._errors import UserError
+from raumvo_jax._paths import check_outputs
 
 # The demo's world and training: small enough for under 5 minutes on an idle 2-core CPU.
 DEMO = {
@@ -82,6 +83,7 @@ def run(args) -> int:
     out = pathlib.Path(args.out).resolve()
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
+    check_outputs({"--out": args.out}, {}, replaced=[args.out] if args.fresh else [])
     if args.fresh and out.exists():
         shutil.rmtree(out)
     progress = not args.no_progress

@@ -168,16 +168,16 @@ def test_cli_builds_caches_and_reports_errors(tmp_path, capsys):
     make_sequence(tmp_path, name="00", frames=3)
     make_sequence(tmp_path, name="01", frames=3)
     code = cli.main(["match", "--data", str(tmp_path), "--seqs", "00", "01", "--matcher", "orb",
-                     "--image-size", "64", "48", "--max-keypoints", "200", "--out", str(tmp_path / "c"),
+                     "--image-size", "64", "48", "--max-keypoints", "200", "--out", str(tmp_path / "matches" / "c"),
                      "--no-progress"])
     assert code == 0
     out = capsys.readouterr().out
     assert "00.npz: 2 pairs" in out and "01.npz: 2 pairs" in out
-    assert load_match_cache(tmp_path / "c" / "01.npz").settings["max_keypoints"] == 200
+    assert load_match_cache(tmp_path / "matches" / "c" / "01.npz").settings["max_keypoints"] == 200
     code = cli.main(["match", "--data", str(tmp_path), "--seqs", "05", "--no-progress"])
     err = capsys.readouterr().err
     assert code == 2 and "sequence folder not found" in err and len(err.strip().splitlines()) == 1
     code = cli.main(["match", "--data", str(tmp_path), "--seqs", "00", "--image-size", "64", "48",
-                     "--out", str(tmp_path / "c"), "--no-progress"])
+                     "--out", str(tmp_path / "matches" / "c"), "--no-progress"])
     err = capsys.readouterr().err
     assert code == 2 and "made with other settings" in err

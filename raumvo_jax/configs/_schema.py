@@ -80,14 +80,21 @@ def _factor(v):
     return None if 0.0 < v <= 1.0 else "must be in (0, 1]"
 
 
+def _sequences(non_empty: bool):
+    """Sequence names as every command's ``--seqs`` takes them (``raumvo_jax._paths``)."""
+    from raumvo_jax._paths import sequence_name_problem
+
+    return lambda v: (_non_empty(v) if non_empty else None) or next(filter(None, map(sequence_name_problem, v)), None)
+
+
 _INT, _FLOAT, _BOOL, _STR = int, float, bool, str
 
 SCHEMA: dict[str, Field] = {
     "name": Field(_STR),
     "seed": Field(_INT, check=_at_least(0)),
     "data.image_size": Field(_INT, list_of=True, length=2, check=_all_positive),
-    "data.train_sequences": Field(_STR, optional=True, list_of=True, check=_non_empty),
-    "data.test_sequences": Field(_STR, optional=True, list_of=True),
+    "data.train_sequences": Field(_STR, optional=True, list_of=True, check=_sequences(True)),
+    "data.test_sequences": Field(_STR, optional=True, list_of=True, check=_sequences(False)),
     "data.matches": Field(_STR, optional=True),
     "data.matcher": Field(_STR, optional=True, check=_matcher_name),
     "data.match_threshold": Field(_FLOAT, check=_unit),
@@ -129,7 +136,7 @@ SCHEMA: dict[str, Field] = {
     "train.log_every": Field(_INT, check=_at_least(1)),
     "train.num_workers": Field(_INT, check=_at_least(0)),
     "train.max_skipped_fraction": Field(_FLOAT, check=_below_one),
-    "eval.sequences": Field(_STR, optional=True, list_of=True, check=_non_empty),
+    "eval.sequences": Field(_STR, optional=True, list_of=True, check=_sequences(True)),
     "eval.stride": Field(_INT, check=_at_least(1)),
     "eval.max_frames": Field(_INT, optional=True, check=_at_least(2)),
     "eval.every": Field(_INT, check=_at_least(1)),

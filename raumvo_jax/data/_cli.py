@@ -28,7 +28,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    from raumvo_jax._paths import check_outputs
     from raumvo_jax.data.synthetic import synthesize
+
+    check_outputs({"--out": args.out}, {})  # synth reads nothing but must not write into the weights cache
 
     if not 1 <= args.sequences <= 100:
         raise ValueError(f"--sequences must be in 1..100, got {args.sequences}")

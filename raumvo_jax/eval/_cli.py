@@ -32,6 +32,7 @@ import warnings
 
 from raumvo_jax._atomic import atomic_write_json, check_finite_json, make_temp_dir
 from raumvo_jax._errors import UserError
+from raumvo_jax._paths import check_outputs, sequence_names
 from raumvo_jax.eval.align import ALIGNMENTS
 from raumvo_jax.eval.kitti_metrics import TRAIN_SEQUENCES, average_metrics, evaluate_sequence_detailed
 from raumvo_jax.eval.tables import format_table, write_tables
@@ -56,12 +57,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
 
 
-def _sequence_name(text: str) -> str:
-    if not re.fullmatch(r"\d{1,2}", text):
-        raise UserError(f"--seqs: {text!r} is not a sequence number like 09")
-    return f"{int(text):02d}"
-
-
 def _note(message: str) -> None:
     print(f"raumvo evaluate: {message}", file=sys.stderr)
 
@@ -75,8 +70,9 @@ def _load(args) -> dict:
         raise UserError(f"--times {args.times}: not a folder")
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         raise UserError(f"--out {args.out}: exists and is not a folder")
+    check_outputs({"--out": args.out}, {"--gt": args.gt, "--pred": args.pred, "--times": args.times})
     if args.seqs:
-        names = sorted({_sequence_name(s) for s in args.seqs})
+        names = sorted(sequence_names(args.seqs))
     else:
         names = sorted(m.group(1) for f in os.listdir(args.pred) if (m := _SEQUENCE_FILE.match(f)))
         if not names:

@@ -29,14 +29,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="disk+lightglue: DISK's integer keypoints, as the reference implementation "
                              "(default: refined to sub-pixel)")
     parser.add_argument("--chunk-pairs", type=int, default=100, help="pairs per resumable chunk (default: 100)")
-    parser.add_argument("--overwrite", action="store_true", help="replace a cache made with other settings")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a cache made with other settings (a stale cache, whose images changed, is "
+                             "rebuilt without it)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from raumvo_jax._paths import check_outputs, sequence_names
     from raumvo_jax.features._api import get_matcher
     from raumvo_jax.features.cache import build_match_cache, load_match_cache
 
+    names = sequence_names(args.seqs)
+    own = args.data / "matches"  # the data root's own cache folder: where this command writes by default
+    check_outputs({"--out": args.out or own}, {"--data": args.data, "--superpoint-weights": args.superpoint_weights,
+                                               "--superglue-weights": args.superglue_weights}, allowed=[own])
     settings = {}
     if args.max_keypoints is not None:
         settings["max_keypoints"] = args.max_keypoints
@@ -50,10 +59,11 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--no-subpixel applies to disk+lightglue, not {args.matcher}")
         settings["subpixel"] = False
     matcher = get_matcher(args.matcher, **settings)
-    for seq in args.seqs:
+    for seq in names:
         path = build_match_cache(args.data, seq, matcher, image_size=tuple(args.image_size), stride=args.stride,
                                  out_dir=args.out, chunk_pairs=args.chunk_pairs, overwrite=args.overwrite,
-                                 progress=not args.no_progress)
+                                 progress=not args.no_progress, log=lambda line: print(f"raumvo match: {line}",
+                                                                                      file=sys.stderr))
         cache = load_match_cache(path)
         confident = int((cache.confidence >= 0.9).sum())
         print(f"{path}: {cache.num_pairs} pairs, {int(cache.counts.sum())} matches "

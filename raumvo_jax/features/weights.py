@@ -31,6 +31,7 @@ import tempfile
 import zipfile
 
 from raumvo_jax._atomic import atomic_path
+from raumvo_jax._paths import weights_dir  # the one home of the cache location (every command protects it)
 
 __all__ = ["REGISTRY", "WeightSource", "WeightsMissing", "WeightsError", "weights_dir", "weight_file",
            "weight_digest", "weight_status", "fetch"]
@@ -66,19 +67,6 @@ class WeightsError(ValueError):
 
 class WeightsMissing(FileNotFoundError):
     """A weight file that is not in the cache: the message names the command that fetches it."""
-
-
-def weights_dir() -> pathlib.Path:
-    """The cache folder: ``$RAUMVO_WEIGHTS``, else the user cache ``.../raumvo-jax/weights``."""
-    if os.environ.get("RAUMVO_WEIGHTS"):
-        return pathlib.Path(os.environ["RAUMVO_WEIGHTS"]).expanduser()
-    if sys.platform == "win32" and os.environ.get("LOCALAPPDATA"):
-        base = pathlib.Path(os.environ["LOCALAPPDATA"])
-    elif sys.platform == "darwin":
-        base = pathlib.Path.home() / "Library" / "Caches"
-    else:
-        base = pathlib.Path(os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache")
-    return base / "raumvo-jax" / "weights"
 
 
 def _source(matcher: str) -> WeightSource:

@@ -90,7 +90,7 @@ def open_training_data(data_config, eval_config, data_root, *, need_matches: boo
                 caches = None
                 break
             try:
-                caches.append(load_match_cache(path, expect=expect))
+                caches.append(load_match_cache(path, expect=expect, sequence=seq))  # stale: refused
             except ValueError as exc:  # another matcher's cache (config data.matcher), or not a cache
                 raise TrainingError(f"{exc} (config data.matcher {matcher!r})" if matcher else str(exc)) from None
     eval_names = eval_config.sequences or names
