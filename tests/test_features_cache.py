@@ -181,3 +181,145 @@ def test_cli_builds_caches_and_reports_errors(tmp_path, capsys):
                      "--out", str(tmp_path / "matches" / "c"), "--no-progress"])
     err = capsys.readouterr().err
     assert code == 2 and "made with other settings" in err
+
+
+# ----------------------------------------------------------------------------- what a cache was made from
+
+
+def _tree(root) -> dict:
+    from test_paths import tree_digest
+
+    return tree_digest(root)
+
+
+def _cli(capsys, *argv):
+    code = cli.main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err.strip().splitlines()
+
+
+def _rerender(root, name="00", frames=5):
+    """The same sequence rendered anew with other content (a ``raumvo synth --overwrite``)."""
+    import shutil
+
+    shutil.rmtree(root / "sequences" / name)
+    images = make_sequence(root, name=name, frames=frames)
+    for i in range(frames):
+        path = root / "sequences" / name / "image_2" / f"{i:06d}.png"
+        cv2.imwrite(str(path), np.repeat(255 - images[i][:, :, None], 3, axis=2))
+
+
+def test_stale_cache_is_rebuilt_by_match_and_refused_by_odometry_and_train(tmp_path, capsys):
+    from raumvo_jax.data import open_kitti_sequence
+
+    make_sequence(tmp_path, frames=5)
+    match = ["match", "--data", tmp_path, "--seqs", "00", "--image-size", 64, 48, "--no-progress"]
+    assert _cli(capsys, *match)[0] == 0
+    path = tmp_path / "matches" / "00.npz"
+    old = load_match_cache(path, sequence=open_kitti_sequence(tmp_path, "00"))  # fresh: accepted
+    _rerender(tmp_path)
+    seq = open_kitti_sequence(tmp_path, "00")
+    rebuild = f"rebuild it with `raumvo match --data {tmp_path} --seqs 00 --matcher sift --image-size 64 48"
+    with pytest.raises(ValueError, match=rf"^{path}: stale match cache of sequence 00: .*; {rebuild}"):
+        load_match_cache(path, sequence=seq)
+    # odometry and train refuse it in one line, before anything is written (no checkpoint needed to see it)
+    before = _tree(tmp_path)
+    code, _, err = _cli(capsys, "odometry", "--checkpoint", tmp_path / "R", "--data", tmp_path, "--seqs", "00",
+                        "--out", tmp_path.parent / "odo", "--no-progress")
+    assert code == 2 and len(err) == 1 and f"{path}: stale match cache of sequence 00" in err[0], err
+    assert rebuild in err[0] and not (tmp_path.parent / "odo").exists()
+    code, _, err = _cli(capsys, "train", "--config", "smoke", "--data", tmp_path, "--workdir", tmp_path.parent / "run",
+                        "--no-progress", "--config.data.train_sequences=['00']", "--config.eval.sequences=['00']")
+    assert code == 2 and len(err) == 1 and f"{path}: stale match cache of sequence 00" in err[0], err
+    assert not (tmp_path.parent / "run").exists() and _tree(tmp_path) == before
+    # match rebuilds it (no --overwrite needed: same settings, other images), saying why
+    code, out, err = _cli(capsys, *match)
+    assert code == 0 and len(err) == 1 and err[0].startswith(f"raumvo match: {path}: stale (") and "rebuilding" in err[0]
+    new = load_match_cache(path, sequence=seq)
+    assert new.meta["inputs"] != old.meta["inputs"]
+    assert _cli(capsys, *match)[2] == []  # now up to date: left as it is, nothing said
+
+
+def test_digest_survives_a_copy_and_sees_sizes_counts_and_sampled_content(tmp_path):
+    import shutil
+
+    from raumvo_jax.data import open_kitti_sequence
+
+    make_sequence(tmp_path / "a", frames=5)
+    build_match_cache(tmp_path / "a", "00", get_matcher("sift", **SIFT), image_size=(64, 48), progress=False)
+    # a copy (new modification times, as cp or git clone give) is the same input
+    shutil.copytree(tmp_path / "a", tmp_path / "b", copy_function=shutil.copy)
+    path = tmp_path / "b" / "matches" / "00.npz"
+    load_match_cache(path, sequence=open_kitti_sequence(tmp_path / "b", "00"))
+    load_match_cache(path, sequence=open_kitti_sequence(tmp_path / "b", "00", stride=2))  # a strided reader
+    frame = tmp_path / "b" / "sequences" / "00" / "image_2" / "000002.png"
+    data = bytearray(frame.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size, other content
+    frame.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"000002.png is not the image the cache was made from \(another SHA-256\)"):
+        load_match_cache(path, sequence=open_kitti_sequence(tmp_path / "b", "00"))
+    cv2.imwrite(str(frame), np.random.default_rng(0).integers(0, 256, (96, 128, 3), dtype=np.uint8))
+    with pytest.raises(ValueError, match=r"000002.png holds \d+ bytes, the cache was made from one of \d+"):
+        load_match_cache(path, sequence=open_kitti_sequence(tmp_path / "b", "00"))
+    shutil.copy(frame.parent / "000004.png", frame.parent / "000005.png")
+    with pytest.raises(ValueError, match="the folder holds 6 images, the cache was made from 5"):
+        load_match_cache(path, sequence=open_kitti_sequence(tmp_path / "b", "00"))
+
+
+def _rewrite(path, **changes):
+    """Rewrite the cache at ``path`` with arrays or meta entries changed (``meta={...}`` merged)."""
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(str(arrays["meta"]))
+    meta.update(changes.pop("meta", {}))
+    for key in changes.pop("drop_meta", ()):
+        meta.pop(key)
+    arrays.update(changes, meta=np.array(json.dumps(meta)))
+    np.savez(path, **arrays)
+
+
+def test_a_cache_of_format_version_1_is_refused_and_rebuilt(tmp_path, capsys):
+    make_sequence(tmp_path, frames=3)
+    match = ["match", "--data", tmp_path, "--seqs", "00", "--image-size", 64, 48, "--no-progress"]
+    assert _cli(capsys, *match)[0] == 0
+    path = tmp_path / "matches" / "00.npz"
+    _rewrite(path, meta={"version": 1}, drop_meta=["inputs"])
+    with pytest.raises(ValueError, match=rf"^{path}: match cache of format version 1, which records no digest of its "
+                                         rf"images .*; rebuild it with `raumvo match --data ROOT --seqs 00 "):
+        load_match_cache(path)
+    code, _, err = _cli(capsys, *match)
+    assert code == 0 and len(err) == 1 and "made by format version 1" in err[0] and "rebuilding" in err[0], err
+    assert load_match_cache(path).meta["version"] == 2
+
+
+@pytest.mark.parametrize("case", ["nan", "outside", "negative", "confidence", "counts"])
+def test_loading_checks_values_and_names_the_first_bad_entry(tmp_path, capsys, case):
+    make_sequence(tmp_path, frames=3)
+    path = build_match_cache(tmp_path, "00", get_matcher("sift", **SIFT), image_size=(64, 48), progress=False)
+    cache = load_match_cache(path)
+    kpa, kpb, conf, counts = cache.keypoints_a.copy(), cache.keypoints_b.copy(), cache.confidence.copy(), cache.counts
+    assert counts[1] > 3
+    expected = {"nan": r"keypoints_a\[1, 3\] = \(nan, [\d.]+\) is not a finite point inside the cache's 64x48 image",
+                "outside": r"keypoints_b\[1, 3\] = \(5000, [\d.]+\) is not a finite point inside the cache's 64x48 image",
+                "negative": r"keypoints_a\[1, 3\] = \([\d.]+, -1\) is not a finite point inside the cache.s 64x48 image",
+                "confidence": r"confidence\[1, 3\] = 1.5 is not in \[0, 1\]",
+                "counts": rf"counts\[1\] = {kpa.shape[1] + 1} is outside \[0, {kpa.shape[1]}\] \(the padded width\)"}[case]
+    if case == "nan":
+        kpa[1, 3, 0] = np.nan
+    elif case == "outside":
+        kpb[1, 3, 0] = 5000.0
+    elif case == "negative":
+        kpa[1, 3, 1] = -1.0
+    elif case == "confidence":
+        conf[1, 3] = 1.5
+    else:
+        counts = counts.copy()
+        counts[1] = kpa.shape[1] + 1
+    kpa[0, counts[0]:] = np.nan  # the padding past counts[p] is never looked at
+    _rewrite(path, keypoints_a=kpa, keypoints_b=kpb, confidence=conf, counts=counts)
+    with pytest.raises(ValueError, match=rf"^{path}: {expected}$"):
+        load_match_cache(path)
+    # and so does odometry, the command that used to fall back to the pose network on every pair
+    code, _, err = _cli(capsys, "odometry", "--checkpoint", tmp_path / "R", "--data", tmp_path, "--seqs", "00",
+                        "--out", tmp_path.parent / f"odo-{case}", "--no-progress")
+    assert code == 2 and len(err) == 1 and str(path) in err[0], err
