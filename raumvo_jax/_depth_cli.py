@@ -144,7 +144,8 @@ def run(args) -> int:
     if len(set(names)) != len(names):
         raise UserError(f"sequences given twice: {' '.join(names)}")
     check_outputs({"--out": args.out}, {"--data": args.data, "--images": args.images, "--gt": args.gt,
-                                        "--checkpoint": args.checkpoint}, replaced=[os.path.join(args.out, n) for n in names])
+                                        "--checkpoint": args.checkpoint},
+                  replaced=[os.path.join(args.out, n) for n in names])  # OUT/NN is replaced as a whole
     from raumvo_jax.train.model import load_model_for_command
 
     model = load_model_for_command(args.checkpoint, args.which, depth_for="")

@@ -234,7 +234,8 @@ def test_stale_cache_is_rebuilt_by_match_and_refused_by_odometry_and_train(tmp_p
     assert not (tmp_path.parent / "run").exists() and _tree(tmp_path) == before
     # match rebuilds it (no --overwrite needed: same settings, other images), saying why
     code, out, err = _cli(capsys, *match)
-    assert code == 0 and len(err) == 1 and err[0].startswith(f"raumvo match: {path}: stale (") and "rebuilding" in err[0]
+    assert code == 0 and len(err) == 1 and err[0].startswith(f"raumvo match: {path}: stale ("), err
+    assert err[0].endswith("; rebuilding")
     new = load_match_cache(path, sequence=seq)
     assert new.meta["inputs"] != old.meta["inputs"]
     assert _cli(capsys, *match)[2] == []  # now up to date: left as it is, nothing said
@@ -299,11 +300,13 @@ def test_loading_checks_values_and_names_the_first_bad_entry(tmp_path, capsys, c
     cache = load_match_cache(path)
     kpa, kpb, conf, counts = cache.keypoints_a.copy(), cache.keypoints_b.copy(), cache.confidence.copy(), cache.counts
     assert counts[1] > 3
-    expected = {"nan": r"keypoints_a\[1, 3\] = \(nan, [\d.]+\) is not a finite point inside the cache's 64x48 image",
-                "outside": r"keypoints_b\[1, 3\] = \(5000, [\d.]+\) is not a finite point inside the cache's 64x48 image",
-                "negative": r"keypoints_a\[1, 3\] = \([\d.]+, -1\) is not a finite point inside the cache.s 64x48 image",
+    inside = "is not a finite point inside the cache's 64x48 image"
+    expected = {"nan": rf"keypoints_a\[1, 3\] = \(nan, [\d.]+\) {inside}",
+                "outside": rf"keypoints_b\[1, 3\] = \(5000, [\d.]+\) {inside}",
+                "negative": rf"keypoints_a\[1, 3\] = \([\d.]+, -1\) {inside}",
                 "confidence": r"confidence\[1, 3\] = 1.5 is not in \[0, 1\]",
-                "counts": rf"counts\[1\] = {kpa.shape[1] + 1} is outside \[0, {kpa.shape[1]}\] \(the padded width\)"}[case]
+                "counts": rf"counts\[1\] = {kpa.shape[1] + 1} is outside \[0, {kpa.shape[1]}\] \(the padded width\)",
+                }[case]
     if case == "nan":
         kpa[1, 3, 0] = np.nan
     elif case == "outside":

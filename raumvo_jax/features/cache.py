@@ -158,8 +158,8 @@ def _rebuild(meta: Mapping[str, Any], path: pathlib.Path, root=None) -> str:
     settings = meta.get("settings") or {}
     size = meta.get("image_size") or ["W", "H"]
     root = "ROOT" if root is None else os.fspath(root)
-    cmd = (f"raumvo match --data {root} --seqs {meta.get('sequence', 'NN')} --matcher {settings.get('matcher', 'sift')} "
-           f"--image-size {size[0]} {size[1]}")
+    cmd = (f"raumvo match --data {root} --seqs {meta.get('sequence', 'NN')} "
+           f"--matcher {settings.get('matcher', 'sift')} --image-size {size[0]} {size[1]}")
     if meta.get("stride", 1) != 1:
         cmd += f" --stride {meta['stride']}"
     if "max_keypoints" in settings:
