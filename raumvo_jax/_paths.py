@@ -61,12 +61,8 @@ def sequence_name(text, option: str = "--seqs") -> str:
 
 
 def sequence_names(texts: Iterable, option: str = "--seqs") -> list[str]:
-    """:func:`sequence_name` of each, in the given order; a sequence named twice is refused."""
-    names = [sequence_name(t, option) for t in texts]
-    twice = sorted({n for n in names if names.count(n) > 1})
-    if twice:
-        raise UserError(f"{option}: sequence {twice[0]} given twice")
-    return names
+    """:func:`sequence_name` of each, in the given order (a command decides about repeats)."""
+    return [sequence_name(t, option) for t in texts]
 
 
 def _real(path: PathLike) -> str:

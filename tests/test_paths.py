@@ -79,8 +79,6 @@ def test_sequence_names():
     for bad in ("../../W/sequences/00", "00/../01", "", "123", "a", "-1", " 1", "0x1"):
         with pytest.raises(UserError, match=r"^--seqs: .* is not a sequence number like 09$"):
             sequence_name(bad)
-    with pytest.raises(UserError, match="^--seqs: sequence 09 given twice$"):
-        sequence_names(["9", "09"])
 
 
 def test_check_outputs_forms(tmp_path, monkeypatch):

@@ -72,7 +72,7 @@ def _load(args) -> dict:
         raise UserError(f"--out {args.out}: exists and is not a folder")
     check_outputs({"--out": args.out}, {"--gt": args.gt, "--pred": args.pred, "--times": args.times})
     if args.seqs:
-        names = sorted(sequence_names(args.seqs))
+        names = sorted(set(sequence_names(args.seqs)))
     else:
         names = sorted(m.group(1) for f in os.listdir(args.pred) if (m := _SEQUENCE_FILE.match(f)))
         if not names:

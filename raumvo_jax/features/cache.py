@@ -195,30 +195,41 @@ def _check_arrays(path, meta, arrays) -> None:
     _check_values(path, meta, arrays, n)
 
 
+def _within(a: np.ndarray, low: float, high: float) -> bool:
+    """Every entry of ``a`` finite and in [low, high] (two reductions: NaN fails both comparisons)."""
+    with np.errstate(invalid="ignore"):
+        return a.size == 0 or bool(a.min() >= low and a.max() <= high)
+
+
 def _check_values(path, meta, arrays, n: int) -> None:
     """Counts in [0, N]; of each pair's first ``counts[p]`` entries: finite keypoints inside the image
-    (pixel centres at integer coordinates: [-0.5, W - 0.5] x [-0.5, H - 0.5]), confidences in [0, 1]."""
+    (pixel centres at integer coordinates: [-0.5, W - 0.5] x [-0.5, H - 0.5]), confidences in [0, 1].
+    Whole arrays are checked first (the padding is zeros); only a failure looks for the first bad
+    entry among the used ones."""
     counts = arrays["counts"]
     bad = np.flatnonzero((counts < 0) | (counts > n))
     if bad.size:
         raise ValueError(f"{path}: counts[{bad[0]}] = {counts[bad[0]]} is outside [0, {n}] (the padded width)")
     w, h = (int(v) for v in meta["image_size"])
-    used = np.arange(n)[None, :] < counts[:, None]
+    used = lambda: np.arange(n)[None, :] < counts[:, None]  # noqa: E731  (P, N): the entries in use
     for name in ("keypoints_a", "keypoints_b"):
-        kp = arrays[name].astype(np.float64)
+        kp = arrays[name]
+        if _within(kp[..., 0], -0.5, w - 0.5) and _within(kp[..., 1], -0.5, h - 0.5):
+            continue
         with np.errstate(invalid="ignore"):
             inside = (kp[..., 0] >= -0.5) & (kp[..., 0] <= w - 0.5) & (kp[..., 1] >= -0.5) & (kp[..., 1] <= h - 0.5)
-        bad = np.argwhere(used & ~inside)
+        bad = np.argwhere(used() & ~inside)
         if bad.size:
             i, j = bad[0]
             raise ValueError(f"{path}: {name}[{i}, {j}] = ({kp[i, j, 0]:g}, {kp[i, j, 1]:g}) is not a finite point "
                              f"inside the cache's {w}x{h} image")
-    conf = arrays["confidence"].astype(np.float64)
-    with np.errstate(invalid="ignore"):
-        bad = np.argwhere(used & ~((conf >= 0.0) & (conf <= 1.0)))
-    if bad.size:
-        i, j = bad[0]
-        raise ValueError(f"{path}: confidence[{i}, {j}] = {conf[i, j]:g} is not in [0, 1]")
+    conf = arrays["confidence"]
+    if not _within(conf, 0.0, 1.0):
+        with np.errstate(invalid="ignore"):
+            bad = np.argwhere(used() & ~((conf >= 0.0) & (conf <= 1.0)))
+        if bad.size:
+            i, j = bad[0]
+            raise ValueError(f"{path}: confidence[{i}, {j}] = {conf[i, j]:g} is not in [0, 1]")
 
 
 # ---------------------------------------------------------------------------------------------
