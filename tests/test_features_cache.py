@@ -288,6 +288,10 @@ def test_a_cache_of_format_version_1_is_refused_and_rebuilt(tmp_path, capsys):
     with pytest.raises(ValueError, match=rf"^{path}: match cache of format version 1, which records no digest of its "
                                          rf"images .*; rebuild it with `raumvo match --data ROOT --seqs 00 "):
         load_match_cache(path)
+    from raumvo_jax.data import open_kitti_sequence
+
+    with pytest.raises(ValueError, match=rf"format version 1, .*`raumvo match --data {tmp_path} --seqs 00 .*`$"):
+        load_match_cache(path, sequence=open_kitti_sequence(tmp_path, "00"))  # as training and odometry load it
     code, _, err = _cli(capsys, *match)
     assert code == 0 and len(err) == 1 and "made by format version 1" in err[0] and "rebuilding" in err[0], err
     assert load_match_cache(path).meta["version"] == 2

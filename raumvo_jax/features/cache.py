@@ -171,13 +171,13 @@ def _rebuild(meta: Mapping[str, Any], path: pathlib.Path, root=None) -> str:
     return f"rebuild it with `{cmd}`"
 
 
-def _check_arrays(path, meta, arrays) -> None:
-    """Shapes, counts and values; the first bad entry named."""
+def _check_arrays(path, meta, arrays, root=None) -> None:
+    """Format, shapes, counts and values; the first bad entry named (root: for the rebuild command)."""
     if meta.get("format") != "raumvo-match-cache":
         raise ValueError(f"{path}: not a raumvo match cache (found format {meta.get('format')!r})")
     if meta.get("version") == 1:
         raise ValueError(f"{path}: match cache of format version 1, which records no digest of its images (so whether "
-                         f"they changed cannot be told); {_rebuild(meta, path)}")
+                         f"they changed cannot be told); {_rebuild(meta, path, root)}")
     if meta.get("version") != FORMAT_VERSION:
         raise ValueError(f"{path}: not a raumvo match cache of format version {FORMAT_VERSION} "
                          f"(found version {meta.get('version')!r})")
@@ -306,7 +306,7 @@ def load_match_cache(path, expect: Mapping[str, Any] | None = None, sequence=Non
     """
     path = pathlib.Path(path)
     meta, arrays = _read_npz(path)
-    _check_arrays(path, meta, arrays)
+    _check_arrays(path, meta, arrays, None if sequence is None else _sequence_root(sequence))
     if expect:
         diffs = _differences(meta, dict(expect))
         if diffs:
