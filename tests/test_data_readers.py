@@ -59,6 +59,19 @@ def test_kitti_gray_camera_uses_p0(tmp_path):
     assert s.image(0).shape == (12, 40, 3)
 
 
+def test_kitti_default_camera(tmp_path):
+    # KITTI's gray-only download (data_odometry_gray) has image_0 and image_1: the default is
+    # image_0 there, and image_2 (the left colour camera) wherever it exists.
+    gray, both = str(tmp_path / "gray"), str(tmp_path / "both")
+    make_kitti(gray, camera="image_0")
+    make_kitti(gray, camera="image_1")
+    assert "/image_0/" in open_kitti_sequence(gray, "00").paths[0].replace(os.sep, "/")
+    make_kitti(both, camera="image_0")
+    make_kitti(both, camera="image_2")
+    assert "/image_2/" in open_kitti_sequence(both, "00").paths[0].replace(os.sep, "/")
+    assert "/image_0/" in open_split(gray, "train")[0].paths[0].replace(os.sep, "/")
+
+
 @pytest.mark.parametrize("case", ["no_seq", "no_images", "truncated", "sizes", "no_p_line", "poses_count",
                                   "times_count", "short", "stride", "bad_pose_line", "bad_calib"])
 def test_kitti_bad_input(tmp_path, case):

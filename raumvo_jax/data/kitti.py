@@ -15,7 +15,7 @@ import numpy as np
 from raumvo_jax.data.sequence import IMAGE_EXTENSIONS, DataError, Sequence, check_frames, natural_key
 from raumvo_jax.geometry import camera as camera_geometry
 
-__all__ = ["open_kitti_sequence", "read_pose_file", "list_kitti_sequences", "CAMERA_TO_P"]
+__all__ = ["open_kitti_sequence", "default_camera", "read_pose_file", "list_kitti_sequences", "CAMERA_TO_P"]
 
 CAMERA_TO_P = {"image_0": "P0", "image_1": "P1", "image_2": "P2", "image_3": "P3"}
 
@@ -65,20 +65,33 @@ def list_kitti_sequences(root: str) -> list[str]:
                   key=natural_key)
 
 
-def open_kitti_sequence(root: str, name: str, camera: str = "image_2", stride: int = 1, min_frames: int = 3,
+def default_camera(seq_dir: str) -> str:
+    """``image_2`` (KITTI's left colour camera) when ``seq_dir`` has it, else the one
+    ``image_0`` .. ``image_3`` folder it has (a copy with the gray cameras only, e.g. the
+    odometry benchmark's ``data_odometry_gray``: ``image_0`` when both gray ones are there)."""
+    present = [c for c in CAMERA_TO_P if os.path.isdir(os.path.join(seq_dir, c))]
+    if "image_2" in present or not present:
+        return "image_2"
+    return present[0]
+
+
+def open_kitti_sequence(root: str, name: str, camera: str | None = None, stride: int = 1, min_frames: int = 3,
                         require_poses: bool = False) -> Sequence:
     """Open sequence ``name`` (e.g. ``"00"``) of a KITTI odometry tree at ``root``.
 
-    camera: ``image_0`` .. ``image_3`` (intrinsics from ``P0`` .. ``P3``). stride: keep every
+    camera: ``image_0`` .. ``image_3`` (intrinsics from ``P0`` .. ``P3``); None:
+    :func:`default_camera` (``image_2``, else the gray left ``image_0``). stride: keep every
     ``stride``-th frame. Every check (folders, calib line, image sizes and readability of the
     headers, pose and time counts, enough frames for a triplet) runs here, before any work,
     and raises a one-line :class:`DataError` / ``FileNotFoundError`` naming the file.
     """
     root = os.fspath(root)
     name = str(name)
+    seq = os.path.join(root, "sequences", name)
+    if camera is None:
+        camera = default_camera(seq)
     if camera not in CAMERA_TO_P:
         raise DataError(f"camera must be one of {', '.join(CAMERA_TO_P)}, got {camera!r}")
-    seq = os.path.join(root, "sequences", name)
     if not os.path.isdir(seq):
         raise FileNotFoundError(f"KITTI sequence folder not found: {seq}")
     img_dir = os.path.join(seq, camera)

@@ -38,6 +38,6 @@ def split_names(root: str, split: str = "train") -> list[str]:
     return names
 
 
-def open_split(root: str, split: str = "train", camera: str = "image_2", stride: int = 1) -> list[Sequence]:
+def open_split(root: str, split: str = "train", camera: str | None = None, stride: int = 1) -> list[Sequence]:
     """Open every sequence of ``split`` under ``root`` (all checks run before returning)."""
     return [open_kitti_sequence(root, n, camera=camera, stride=stride) for n in split_names(root, split)]

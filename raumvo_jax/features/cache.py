@@ -187,7 +187,7 @@ class _FrameSource:
     """Grey frames of ``ROOT/sequences/NN/image_2`` through the project's KITTI reader
     (``raumvo_jax.data.open_kitti_sequence``, which checks folders, calib and image sizes first)."""
 
-    def __init__(self, root, sequence: str, camera: str = "image_2"):
+    def __init__(self, root, sequence: str, camera: str | None = None):
         from raumvo_jax.data import open_kitti_sequence
 
         self.sequence = open_kitti_sequence(root, sequence, camera=camera, stride=1, min_frames=2)
