@@ -23,6 +23,21 @@ def test_five_point_recovers_pose(scene):
     assert np.mean(res.inliers[~scene.inlier[0]]) < 0.2
 
 
+@pytest.mark.parametrize("method", sorted(baselines.FIVE_POINT_METHODS))
+def test_five_point_methods_recover_pose(scene, method):
+    # Each robust estimator on the same scene (10 % outliers, 0.3 px noise): within 0.3 deg
+    # of the truth and the outliers flagged (LMedS tolerates < 50 % outliers).
+    res = baselines.five_point(scene.keypoints_a[0], scene.keypoints_b[0], scene.K[0], method=method)
+    assert res.success
+    assert rotation_error_deg(res.rotation, scene.R_a_b[0]) < 0.3
+    assert np.mean(res.inliers[~scene.inlier[0]]) < 0.2
+
+
+def test_five_point_refuses_an_unknown_method(scene):
+    with pytest.raises(ValueError, match="five_point: argument 'method' must be one of .*got 'prosac'"):
+        baselines.five_point(scene.keypoints_a[0], scene.keypoints_b[0], scene.K[0], method="prosac")
+
+
 def test_pnp_from_depth_is_metric(scene):
     res = baselines.pnp_from_depth(scene.keypoints_a[0], scene.keypoints_b[0], scene.depth_a[0], scene.K[0])
     assert res.success

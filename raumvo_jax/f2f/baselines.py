@@ -1,6 +1,6 @@
 """Two-view baselines for the paper's comparisons (OpenCV, numpy float64, one pair at a time).
 
-- :func:`five_point`: ``cv2.findEssentialMat`` (RANSAC) + ``cv2.recoverPose``;
+- :func:`five_point`: ``cv2.findEssentialMat`` (RANSAC, LMedS or MAGSAC++) + ``cv2.recoverPose``;
 - :func:`pnp_from_depth`: ``cv2.solvePnPRansac`` on matches lifted to 3D with a
   depth map of image a;
 - :func:`align_translation_scale`: the paper's scale alignment (Discussion,
@@ -16,7 +16,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-__all__ = ["TwoViewPose", "five_point", "pnp_from_depth", "ScaleAlignment", "align_translation_scale"]
+__all__ = ["TwoViewPose", "five_point", "FIVE_POINT_METHODS", "pnp_from_depth", "ScaleAlignment",
+           "align_translation_scale"]
 
 
 class TwoViewPose(NamedTuple):
@@ -46,20 +47,31 @@ def _failed(n):
     return TwoViewPose(np.eye(3), np.zeros(3), np.zeros(n, bool), False)
 
 
-def five_point(keypoints_a, keypoints_b, K, *, threshold_px: float = 1.0, confidence: float = 0.999) -> TwoViewPose:
+# five_point's robust estimators by name: OpenCV's flags for cv2.findEssentialMat.
+FIVE_POINT_METHODS = {"ransac": cv2.RANSAC, "lmeds": cv2.LMEDS, "magsac": cv2.USAC_MAGSAC}
+
+
+def five_point(keypoints_a, keypoints_b, K, *, threshold_px: float = 1.0, confidence: float = 0.999,
+               method: str = "ransac") -> TwoViewPose:
     """Relative pose by Nister's five-point algorithm in RANSAC, then cheirality.
 
     keypoints_a, keypoints_b: (N, 2) pixels; K: (3, 3). OpenCV's
     ``recoverPose(E, points1, points2)`` returns ``(R, t)`` with
     ``x2 ~ R x1 + t``; passing image b as "1" and a as "2" gives ``R_a_b`` and
-    the unit ``t_a_b`` directly. Fewer than 5 matches: ``success=False``.
+    the unit ``t_a_b`` directly. method: a key of :data:`FIVE_POINT_METHODS` (``"ransac"``, plain
+    RANSAC; ``"magsac"``, OpenCV's USAC MAGSAC++, whose ``threshold_px`` is the largest residual
+    it marginalises over; ``"lmeds"``, least median, which ignores ``threshold_px``). Fewer than
+    5 matches: ``success=False``.
     """
+    if method not in FIVE_POINT_METHODS:
+        raise ValueError(f"f2f.baselines.five_point: argument 'method' must be one of "
+                         f"{', '.join(FIVE_POINT_METHODS)}, got {method!r}")
     kpa, kpb, K = _check_matches("five_point", keypoints_a, keypoints_b, K)
     n = kpa.shape[0]
     if n < 5 or not (np.all(np.isfinite(kpa)) and np.all(np.isfinite(kpb))):
         return _failed(n)
     try:  # degenerate point sets make OpenCV's solvers raise: a failed estimate, not an error
-        E, mask = cv2.findEssentialMat(kpb, kpa, K, method=cv2.RANSAC, prob=confidence, threshold=threshold_px)
+        E, mask = cv2.findEssentialMat(kpb, kpa, K, method=FIVE_POINT_METHODS[method], prob=confidence, threshold=threshold_px)
         if E is None or E.shape != (3, 3):
             return _failed(n)
         _, R, t, mask_pose = cv2.recoverPose(E, kpb, kpa, K, mask=mask.copy())
