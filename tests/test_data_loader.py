@@ -173,6 +173,11 @@ def test_match_source_checks(root):
         TripletLoader(seqs(root), matches=[FakeMatches((96, 32), stride=2), None], image_size=(48, 16))
     with pytest.raises(DataError, match="images of 96x96"):
         TripletLoader(seqs(root), matches=[FakeMatches((96, 96)), None], image_size=(48, 16))
+    # real KITTI: 1241x376 frames matched at the network's 640x192 (aspect 3.30 vs 3.33) are the
+    # same frames resized; 2 % off in aspect is not (48x16 is 3.0: 91x30, 1.1 % off, passes; 123x40, 2.5 %, does not)
+    TripletLoader(seqs(root), matches=[FakeMatches((91, 30)), None], image_size=(48, 16))
+    with pytest.raises(DataError, match="images of 123x40"):
+        TripletLoader(seqs(root), matches=[FakeMatches((123, 40)), None], image_size=(48, 16))
     with pytest.raises(DataError, match="1 match sources for 2 sequences"):
         TripletLoader(seqs(root), matches=[None], image_size=(48, 16))
     with pytest.raises(DataError, match="sequence 01 has no 'image_size'"):

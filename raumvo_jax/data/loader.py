@@ -125,7 +125,9 @@ class TripletLoader:
                 raise DataError(f"loader: match source of sequence {s.name} has stride {m.stride}, "
                                 f"the sequence stride {s.stride}")
             msize = tuple(int(v) for v in m.image_size)
-            if abs(msize[0] / msize[1] - s.image_size[0] / s.image_size[1]) > 0.02:
+            # the same frames resized (KITTI's 1241x376 to the network's 640x192 is a 1 % change of
+            # aspect), not another camera or crop: a relative bound
+            if abs((msize[0] / msize[1]) / (s.image_size[0] / s.image_size[1]) - 1.0) > 0.02:
                 raise DataError(f"loader: match source of sequence {s.name} is for images of {msize[0]}x{msize[1]}, "
                                 f"the sequence has {s.image_size[0]}x{s.image_size[1]}")
         self.sequences = sequences
