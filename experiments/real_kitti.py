@@ -49,7 +49,8 @@ CONFIG = {
     "five_point": {"method": "magsac", "threshold_px": 1.0, "confidence": 0.999},
     "trained_matcher": ["disk+lightglue", "native"],   # the matches of the odometry stage
     "depth": {"crop": "garg", "min_depth": 1e-3, "max_depth": 80.0, "scaling": "median", "strip_frame": 0,
-              "gray": True},                 # colour frames to gray (the training frames are image_0)
+              "gray": True,                  # colour frames to gray (the training frames are image_0)
+              "velodyne_depth": True},       # the benchmark's depth (Velodyne x), as `raumvo depth --raw`
     # issue 23's targets (degrees; disk+lightglue, plain F2F, identity start)
     "targets": {"native_median": 0.04, "native_p90": 0.15, "small_median": 0.06, "chained_ate_m": 2.0},
 }
@@ -336,7 +337,7 @@ def depth_scores(raw_root: str, run: str, config: dict) -> dict:
             rgb = np.asarray(drive.sequence.image(i))
             image = gray_frame(rgb) if cfg["gray"] else rgb
             pred = np.asarray(model.predict_depth(network_frame(image, model.image_size)[None]))[0, ..., 0]
-            gt = drive.lidar_depth(i)
+            gt = drive.lidar_depth(i, velodyne_depth=cfg["velodyne_depth"]).astype(np.float32)
             gts.append(gt)
             preds.append(resize_depth(pred, (gt.shape[1], gt.shape[0])))
             frames.append([folder, int(drive.sequence.frame_ids[i])])
@@ -362,7 +363,8 @@ def depth_strip_image(raw_root: str, run: str, config: dict, frame: int) -> np.n
     rgb = np.asarray(drive.sequence.image(frame))
     image = gray_frame(rgb) if config["depth"]["gray"] else rgb
     pred = np.asarray(model.predict_depth(network_frame(image, model.image_size)[None]))[0, ..., 0]
-    return depth_strip(image, pred, drive.lidar_depth(frame), min_depth=config["depth"]["min_depth"],
+    gt = drive.lidar_depth(frame, velodyne_depth=config["depth"]["velodyne_depth"])
+    return depth_strip(image, pred, gt, min_depth=config["depth"]["min_depth"],
                        max_depth=config["depth"]["max_depth"])
 
 
