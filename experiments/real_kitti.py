@@ -349,10 +349,10 @@ def depth_scores(raw_root: str, run: str, config: dict) -> dict:
 
 
 def depth_strip_image(raw_root: str, run: str, config: dict, frame: int) -> np.ndarray:
-    """(3H, W, 3) uint8 depth strip (``demo.depth_strip``: the frame the network saw, its depth,
-    the LiDAR points) of frame ``frame`` of the first drive under ``raw_root``."""
+    """(3H, W, 3) uint8 depth strip (``eval.depth.depth_strip``: the frame the network saw, its depth,
+    the LiDAR points as 5-pixel squares) of frame ``frame`` of the first drive under ``raw_root``."""
     from raumvo_jax.data import list_kitti_raw_drives, open_kitti_raw_drive
-    from raumvo_jax.demo import depth_strip
+    from raumvo_jax.eval.depth import depth_strip
     from raumvo_jax.odometry import network_frame
     from raumvo_jax.train import load_model
     from raumvo_jax.train.checkpoint import latest_step
@@ -365,7 +365,7 @@ def depth_strip_image(raw_root: str, run: str, config: dict, frame: int) -> np.n
     pred = np.asarray(model.predict_depth(network_frame(image, model.image_size)[None]))[0, ..., 0]
     gt = drive.lidar_depth(frame, velodyne_depth=config["depth"]["velodyne_depth"])
     return depth_strip(image, pred, gt, min_depth=config["depth"]["min_depth"],
-                       max_depth=config["depth"]["max_depth"])
+                       max_depth=config["depth"]["max_depth"], point_radius=2)
 
 
 # ----------------------------------------------------------------------------- report
@@ -398,7 +398,7 @@ def rotation_lines(rotation: dict, odometry: dict | None) -> list[str]:
              f"| matches | method | median | mean | 90th pct | max | failed | {METRIC_HEADER} |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     rows = [(key, m, t[m]) for key, t in rotation.items() for m in ("f2f_identity", "five_point")]
-    rows += [(k.split("/", 1)[1], "f2f_pose_start" + (" (in-sample start)" if True else ""), v)
+    rows += [(k.split("/", 1)[1], "f2f_pose_start (the in-sample network's start)", v)
              for k, v in (odometry or {}).items() if k.startswith("f2f_pose_start/")]
     for key, method, entry in rows:
         s = entry["stats"]

@@ -27,7 +27,10 @@ def _compile_once(tmp_path_factory):
         yield
 
 
-NAMES = ["01_quickstart.ipynb", "02_f2f_and_gradients.ipynb", "03_evaluate_trajectories.ipynb"]
+NAMES = ["01_quickstart.ipynb", "02_f2f_and_gradients.ipynb", "03_evaluate_trajectories.ipynb", "04_real_kitti.ipynb"]
+NEEDS_SHARED_DATA = {"04_real_kitti.ipynb"}  # real KITTI frames: skipped where ../shared is absent
+# 04 matches a real pair with DISK + LightGlue and 60 with SIFT: 418 s on the loaded 2-core machine
+RUNS = [pytest.param(n, marks=pytest.mark.slow) if n in NEEDS_SHARED_DATA else n for n in NAMES]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -38,8 +41,11 @@ def test_notebook_is_stored_without_outputs(name):
             assert cell.get("outputs", []) == [] and cell.get("execution_count") is None, f"{name}: clear the outputs"
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_notebook_runs(name, monkeypatch, tmp_path):
+@pytest.mark.parametrize("name", RUNS)
+def test_notebook_runs(name, monkeypatch, tmp_path, request):
+    if name in NEEDS_SHARED_DATA:
+        monkeypatch.setenv("RAUMVO_SHARED_DATA", str(request.getfixturevalue("shared_data")))
+        monkeypatch.setenv("RAUMVO_REAL_KITTI_WORK", str(tmp_path / "no_cached_results"))  # its small-work path
     nbformat = pytest.importorskip("nbformat", reason="notebook tests need the test extra (pip install -e '.[test]')")
     nbclient = pytest.importorskip("nbclient", reason="notebook tests need the test extra (pip install -e '.[test]')")
     pytest.importorskip("ipykernel", reason="notebook tests need the test extra (pip install -e '.[test]')")

@@ -70,7 +70,7 @@ def _pairs(shared_data, matcher_name):
     return rows
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # DISK + LightGlue compiled for 640x192: 345 s on the loaded 2-core machine
 def test_disk_lightglue_and_plain_f2f_on_real_pairs(shared_data):
     rows = _pairs(shared_data, "disk+lightglue")
     for i, q in zip(PAIRS, rows):
@@ -81,8 +81,7 @@ def test_disk_lightglue_and_plain_f2f_on_real_pairs(shared_data):
     assert f2f <= F2F_MEDIAN_MAX_DEG, rows
 
 
-@pytest.mark.slow
-def test_sift_on_real_pairs(shared_data):
+def test_sift_on_real_pairs(shared_data):  # 5.6 s on the loaded 2-core machine
     rows = _pairs(shared_data, "sift")
     for i, q in zip(PAIRS, rows):
         assert q["confident"] >= SIFT_CONFIDENT_MIN, (i, q)
