@@ -678,4 +678,7 @@ def write_png(path: pathlib.Path, rgb) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (OSError, ValueError) as exc:  # a missing cache, a bad data root: one line naming the file
+        sys.exit(f"experiments/real_kitti.py: error: {exc}")
