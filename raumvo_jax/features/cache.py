@@ -330,7 +330,7 @@ class _FrameSource:
     (``raumvo_jax.data.open_kitti_sequence``, which checks folders, calib and image sizes first);
     ``paths`` and ``image_size`` (W, H) of the files, for the cache's digest."""
 
-    def __init__(self, root, sequence: str, camera: str = "image_2"):
+    def __init__(self, root, sequence: str, camera: str | None = None):
         from raumvo_jax.data import open_kitti_sequence
 
         self.sequence = open_kitti_sequence(root, sequence, camera=camera, stride=1, min_frames=2)
