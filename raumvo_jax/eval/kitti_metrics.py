@@ -215,20 +215,16 @@ def _check_inputs(T_w_gt, T_w_pred, frames, align):
     return gt, pred, frames
 
 
-def evaluate_sequence_detailed(T_w_gt, T_w_pred, align: str = "7dof", *, frames=None) -> SequenceEvaluation:
-    """KITTI metrics of one sequence, with the arrays behind them (see module docstring).
+def _segments(dist, frames):
+    """The KITTI segments of a sequence: every SEGMENT_STEP-th ground-truth frame starts one of
+    each length in SEGMENT_LENGTHS that ends inside the sequence, both ends among ``frames``.
 
-    T_w_gt: (N_gt, 4, 4) whole ground truth, ``T_world_cam``; T_w_pred: (M, 4, 4)
-    predicted ``T_world_cam`` of ``frames`` (M,) (default ``arange(M)``, then
-    M <= N_gt is required); align: one of ``ALIGNMENTS``.
+    dist: (N_gt,) path distance (m) of the whole ground truth; frames: (M,) evaluated frames.
+    Returns (first (G,) ground-truth start frame, length (G,) m, s (G,) and e (G,) indices into
+    ``frames`` of the start and end), ordered by (start, length) as the reference tools list them.
     """
-    gt_all, pred, frames = _check_inputs(T_w_gt, T_w_pred, frames, align)
-    n_gt = gt_all.shape[0]
-    gt = express_in_first(gt_all[frames])
-    pred, alignment = align_trajectory(gt, express_in_first(pred), align)
-
-    # Segments, all lengths at once: (L, S) grids of start and end frames.
-    dist = path_distances(gt_all)
+    n_gt = dist.shape[0]
+    # all lengths at once: (L, S) grids of start and end frames
     position = np.full(n_gt, -1, dtype=np.int64)
     position[frames] = np.arange(frames.shape[0])
     starts = np.arange(0, n_gt, SEGMENT_STEP)
@@ -237,12 +233,39 @@ def evaluate_sequence_detailed(T_w_gt, T_w_pred, align: str = "7dof", *, frames=
     starts_grid = np.broadcast_to(starts[None, :], ends.shape)
     ends_safe = np.minimum(ends, n_gt - 1)
     valid = (ends < n_gt) & (position[starts_grid] >= 0) & (position[ends_safe] >= 0)
-    # Order segments by (start, length), as the reference tools list them.
     valid_t = valid.T
     first = starts_grid.T[valid_t]
     last = ends.T[valid_t]
     seg_len = np.broadcast_to(lengths[None, :], valid_t.shape)[valid_t]
-    s, e = position[first], position[last]
+    return first, seg_len, position[first], position[last]
+
+
+def _per_length(seg_t, seg_r, seg_len) -> dict:
+    """Metrics per segment length: t_err (%), r_err (deg / 100 m), segments; None where none."""
+    per_length = {}
+    for length in SEGMENT_LENGTHS:
+        pick = seg_len == length
+        per_length[str(length)] = {
+            "t_err": float(np.mean(seg_t[pick]) * 100.0) if pick.any() else None,
+            "r_err": float(np.degrees(np.mean(seg_r[pick])) * 100.0) if pick.any() else None,
+            "segments": int(pick.sum()),
+        }
+    return per_length
+
+
+def evaluate_sequence_detailed(T_w_gt, T_w_pred, align: str = "7dof", *, frames=None) -> SequenceEvaluation:
+    """KITTI metrics of one sequence, with the arrays behind them (see module docstring).
+
+    T_w_gt: (N_gt, 4, 4) whole ground truth, ``T_world_cam``; T_w_pred: (M, 4, 4)
+    predicted ``T_world_cam`` of ``frames`` (M,) (default ``arange(M)``, then
+    M <= N_gt is required); align: one of ``ALIGNMENTS``.
+    """
+    gt_all, pred, frames = _check_inputs(T_w_gt, T_w_pred, frames, align)
+    gt = express_in_first(gt_all[frames])
+    pred, alignment = align_trajectory(gt, express_in_first(pred), align)
+
+    dist = path_distances(gt_all)
+    first, seg_len, s, e = _segments(dist, frames)
     pred_inv, gt_inv = affine_inverse(pred), affine_inverse(gt)
     E = _error_poses(pred_inv, pred, gt_inv, gt, s, e)  # inv(P_s^-1 P_e) @ (G_s^-1 G_e)
     seg_t = _translation_norm(E) / seg_len
@@ -257,14 +280,6 @@ def evaluate_sequence_detailed(T_w_gt, T_w_pred, align: str = "7dof", *, frames=
     residual = gt[:, :3, 3] - pred[:, :3, 3]
     ate = float(np.sqrt(np.mean(np.sum(residual * residual, axis=1))))
 
-    per_length = {}
-    for length in SEGMENT_LENGTHS:
-        pick = seg_len == length
-        per_length[str(length)] = {
-            "t_err": float(np.mean(seg_t[pick]) * 100.0) if pick.any() else None,
-            "r_err": float(np.degrees(np.mean(seg_r[pick])) * 100.0) if pick.any() else None,
-            "segments": int(pick.sum()),
-        }
     if seg_t.size == 0:
         warnings.warn(
             f"evaluate: the evaluated ground truth ({dist[frames[-1]] - dist[frames[0]]:.1f} m) has no "
@@ -282,7 +297,7 @@ def evaluate_sequence_detailed(T_w_gt, T_w_pred, align: str = "7dof", *, frames=
         "length_m": float(dist[frames[-1]] - dist[frames[0]]),
         "segments": int(seg_t.size),
         "scale": float(alignment.scale),
-        "per_length": per_length,
+        "per_length": _per_length(seg_t, seg_r, seg_len),
     }
     return SequenceEvaluation(
         metrics=metrics,
