@@ -44,8 +44,8 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench_lightglue import LOAD_WHEEL, Reference  # noqa: E402
+from raumvo_jax.data import read_frame_pair  # noqa: E402
 from raumvo_jax.features import get_matcher, weights  # noqa: E402
-from raumvo_jax.features.quality import KITTI06_PAIRS, load_kitti06_pair  # noqa: E402
 
 _PAIR_DRIVER = LOAD_WHEEL + r"""
 from kornia.feature import DISK
@@ -97,7 +97,11 @@ def main(argv=None) -> int:
     except weights.WeightsMissing as exc:
         raise SystemExit(str(exc))
     sift = get_matcher("sift")
-    a, b, _, _ = load_kitti06_pair(args.data, KITTI06_PAIRS[2], (640, 192))  # 12-13 colour
+    kitti = args.data / "kitti_odometry"
+    frames = kitti / "frames_06"
+    a, b, _, _ = read_frame_pair(frames / "kitti06-12-color.png", frames / "kitti06-13-color.png",
+                                 kitti / "calib" / "06_calib.txt", poses=kitti / "poses" / "06.txt", frames=(12, 13),
+                                 size=(640, 192))
 
     def run_port():
         return port.match(port.detect(a), port.detect(b))

@@ -35,9 +35,10 @@ import numpy as np
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from raumvo_jax.data import read_frame_pair  # noqa: E402
 from raumvo_jax.features import get_matcher  # noqa: E402
 from raumvo_jax.features.quality import fundamental_from_pose, sampson_distance  # noqa: E402
-from raumvo_jax.geometry import camera, se3  # noqa: E402
+from raumvo_jax.geometry import se3  # noqa: E402
 
 PAIRS = [  # (file a, file b, frame a, frame b)
     ("kitti06-12.png", "kitti06-13.png", 12, 13),
@@ -144,10 +145,6 @@ def main(argv=None) -> int:
             print(f"  {name:40s} {w}x{h}: {med:8.1f} ms  (min {min(s):.1f}, max {max(s):.1f}; "
                   f"first call {results['compile_s'][f'{name} {w}x{h}']:.1f} s)")
 
-    poses = np.loadtxt(kitti / "poses" / "06.txt").reshape(-1, 3, 4)
-    T_w = np.tile(np.eye(4), (len(poses), 1, 1))
-    T_w[:, :3] = poses
-    K_native = camera.intrinsics_from_kitti_calib(kitti / "calib" / "06_calib.txt", camera="P0")
     quality_matchers = {"sift": matchers["sift"], "orb": matchers["orb"]}
     if args.superpoint_weights and args.superglue_weights:
         quality_matchers["superpoint+superglue"] = get_matcher(
@@ -159,15 +156,11 @@ def main(argv=None) -> int:
         for size in (None, (640, 192)):
             total_conf = total_in = 0
             for fa, fb, ia, ib in PAIRS:
-                a, b = load_rgb(frames / fa), load_rgb(frames / fb)
-                native = (a.shape[1], a.shape[0])
-                K = K_native
-                if size is not None:
-                    a = cv2.resize(a, size, interpolation=cv2.INTER_AREA)
-                    b = cv2.resize(b, size, interpolation=cv2.INTER_AREA)
-                    K = camera.resize_intrinsics(K_native, native, size)
+                a, b, T_a_b, K = read_frame_pair(frames / fa, frames / fb, kitti / "calib" / "06_calib.txt",
+                                                 poses=kitti / "poses" / "06.txt", frames=(ia, ib), size=size)
+                native = (a.shape[1], a.shape[0])  # the label of size None
                 matches = m.match(m.detect(a), m.detect(b))
-                F = fundamental_from_pose(se3.relative(T_w[ia], T_w[ib]), K, K)
+                F = fundamental_from_pose(T_a_b, K, K)
                 d = sampson_distance(matches.keypoints_a, matches.keypoints_b, F)
                 confident = matches.confidence >= 0.9
                 n_conf = int(confident.sum())

@@ -1,8 +1,8 @@
 """Quality of the disk+lightglue matches on the six real KITTI-06 pairs (issue 15 item 4).
 
-For each image size and keypoint setting asked for, every pair of ``features.quality.KITTI06_PAIRS``
-is matched (``match(detect(a), detect(b))``, the matcher's other settings at their defaults) and
-scored by ``features.quality.match_quality`` against the ground-truth geometry: matches at
+For each image size and keypoint setting asked for, every pair of ``PAIRS`` (below; the matcher
+tests score the same pairs) is matched (``match(detect(a), detect(b))``, the matcher's other
+settings at their defaults) and scored by ``features.quality.match_quality`` against the ground-truth geometry: matches at
 confidence >= 0.9, the fraction of them within 1 px Sampson distance, and plain F2F's rotation
 error (``robust=None``, the paper's; identity start, float32). The issue's targets: >= 200
 confident matches, >= 95 % within 1 px (90 % on 13-17, three frames apart), F2F within 0.05 deg on
@@ -24,6 +24,31 @@ import sys
 import time
 
 sys.path.insert(0, os.fspath(pathlib.Path(__file__).resolve().parents[1]))
+
+# The real pairs of ``../shared/data/kitti_odometry/frames_06`` (issue 6's): (label, file a, file b,
+# frame a, frame b); frame b None: the right camera of frame a (stereo, a pure translation along +x,
+# identity rotation). 13-17 is the wide-baseline pair (4 frames).
+PAIRS = (
+    ("12-13 grey", "kitti06-12.png", "kitti06-13.png", 12, 13),
+    ("435-436 grey", "kitti06-435.png", "kitti06-436.png", 435, 436),
+    ("12-13 colour", "kitti06-12-color.png", "kitti06-13-color.png", 12, 13),
+    ("13-14 colour", "kitti06-13-color.png", "kitti06-14-color.png", 13, 14),
+    ("13-17 colour", "kitti06-13-color.png", "kitti06-17-color.png", 13, 17),
+    ("12 L/R grey", "kitti06-12.png", "kitti06-12-R.png", 12, None),
+)
+
+
+def load_pair(data, pair, size=None):
+    """One pair of :data:`PAIRS` from ``data`` (``../shared/data``): ``(image_a, image_b)`` (H, W, 3)
+    uint8 RGB, ``T_a_b`` (4, 4) from ``poses/06.txt`` (or the stereo baseline), ``K`` (3, 3) for
+    ``size`` (W, H; None: the native 1226x370). See ``raumvo_jax.data.read_frame_pair``."""
+    from raumvo_jax.data import read_frame_pair
+
+    root = pathlib.Path(data) / "kitti_odometry"
+    _, file_a, file_b, frame_a, frame_b = pair
+    temporal = {} if frame_b is None else {"poses": root / "poses" / "06.txt", "frames": (frame_a, frame_b)}
+    return read_frame_pair(root / "frames_06" / file_a, root / "frames_06" / file_b, root / "calib" / "06_calib.txt",
+                           size=size, **temporal)
 
 
 def _size(text: str):
@@ -50,7 +75,7 @@ def main(argv=None) -> int:
         parser.error(f"--data {args.data}: no kitti_odometry/frames_06 folder (the shared data)")
 
     from raumvo_jax.features import get_matcher
-    from raumvo_jax.features.quality import KITTI06_PAIRS, load_kitti06_pair, match_quality
+    from raumvo_jax.features.quality import match_quality
 
     rows = []
     print("| size | subpixel | pair | confident | within 1 px | plain F2F error deg | s per pair (detect both + match) |")
@@ -58,8 +83,8 @@ def main(argv=None) -> int:
     for setting in args.subpixel:
         matcher = get_matcher("disk+lightglue", max_keypoints=args.max_keypoints, subpixel=setting == "on")
         for size in args.sizes:
-            for i, pair in enumerate(KITTI06_PAIRS):
-                a, b, T_a_b, K = load_kitti06_pair(args.data, pair, size)
+            for i, pair in enumerate(PAIRS):
+                a, b, T_a_b, K = load_pair(args.data, pair, size)
                 if i == 0:  # compiled before timing (one program per image size)
                     matcher.match(matcher.detect(a), matcher.detect(b))
                 t = time.perf_counter()

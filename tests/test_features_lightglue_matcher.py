@@ -7,6 +7,7 @@ Tests that need the real weights skip with the fetch command when they are not c
 
 import json
 import pathlib
+import sys
 
 import cv2
 import numpy as np
@@ -15,7 +16,12 @@ import pytest
 from raumvo_jax import cli
 from raumvo_jax.features import MATCHER_NAMES, build_match_cache, get_matcher, load_match_cache, match_pair
 from raumvo_jax.features import weights
-from raumvo_jax.features.quality import KITTI06_PAIRS, load_kitti06_pair, match_quality
+from raumvo_jax.features.quality import match_quality
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+# the six real pairs of ../shared/data are the experiment's that measures them (kitti06_match_quality.py)
+from kitti06_match_quality import PAIRS as KITTI06_PAIRS  # noqa: E402
+from kitti06_match_quality import load_pair as load_kitti06_pair  # noqa: E402
 
 FIXTURES = pathlib.Path(__file__).parent / "fixtures"
 FETCH = "raumvo weights fetch disk+lightglue"

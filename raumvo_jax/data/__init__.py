@@ -2,6 +2,7 @@
 
 - Sequences: :func:`open_kitti_sequence`, :func:`open_image_folder` -> :class:`Sequence`;
   :func:`open_split` opens the train or test sequences of a KITTI-layout root.
+- Two frames with their true motion and intrinsics: :func:`read_frame_pair`.
 - Training batches: :class:`TripletLoader` (see ``docs/INTERFACES.md``, "Training batches").
 - Synthetic world: :func:`synthesize` (the ``raumvo synth`` command), :func:`make_trajectory`,
   :func:`make_city`, :class:`Renderer`, :func:`kitti_like_intrinsics`.
@@ -9,6 +10,7 @@
 
 from raumvo_jax.data.augment import ColorJitter, apply_color_jitter, flip_triplet, sample_color_jitter
 from raumvo_jax.data.folder import open_image_folder, read_intrinsics
+from raumvo_jax.data.frame_pair import read_frame_pair
 from raumvo_jax.data.kitti import list_kitti_sequences, open_kitti_sequence, read_pose_file
 from raumvo_jax.data.loader import TripletLoader, prepare_matches, resize_image
 from raumvo_jax.data.sampler import TripletSampler
@@ -33,6 +35,7 @@ __all__ = [
     "open_image_folder",
     "read_intrinsics",
     "read_pose_file",
+    "read_frame_pair",
     "list_kitti_sequences",
     "open_split",
     "split_names",

@@ -4,11 +4,9 @@
 numpy. Convention: ``T_a_b`` maps points in camera b to camera a
 (``f_a ~ R_a_b f_b + t_a_b``), so ``x_a^T F x_b = 0`` for a true match.
 
-The real-frame check (issue 6's pairs, used by the matcher tests and benchmarks):
-``KITTI06_PAIRS`` (six pairs of ``../shared/data/kitti_odometry/frames_06``),
-``load_kitti06_pair(data, pair, size) -> (image_a, image_b, T_a_b, K)`` and
-``match_quality(matches, T_a_b, K) -> dict`` (confident matches, their fraction
-within 1 px Sampson distance, and plain F2F's rotation error on them).
+``match_quality(matches, T_a_b, K) -> dict``: confident matches, their fraction within 1 px
+Sampson distance, and plain F2F's rotation error on them (the matcher tests, benchmarks and
+experiments score real pairs read by ``data.read_frame_pair`` with it).
 """
 
 from __future__ import annotations
@@ -17,18 +15,7 @@ import numpy as np
 
 from raumvo_jax.geometry import se3, so3
 
-__all__ = ["fundamental_from_pose", "sampson_distance", "KITTI06_PAIRS", "load_kitti06_pair", "match_quality"]
-
-# (label, file a, file b, frame a, frame b); frame b None: the right camera of frame a (stereo,
-# a pure translation along +x, identity rotation). 13-17 is the wide-baseline pair (4 frames).
-KITTI06_PAIRS = (
-    ("12-13 grey", "kitti06-12.png", "kitti06-13.png", 12, 13),
-    ("435-436 grey", "kitti06-435.png", "kitti06-436.png", 435, 436),
-    ("12-13 colour", "kitti06-12-color.png", "kitti06-13-color.png", 12, 13),
-    ("13-14 colour", "kitti06-13-color.png", "kitti06-14-color.png", 13, 14),
-    ("13-17 colour", "kitti06-13-color.png", "kitti06-17-color.png", 13, 17),
-    ("12 L/R grey", "kitti06-12.png", "kitti06-12-R.png", 12, None),
-)
+__all__ = ["fundamental_from_pose", "sampson_distance", "match_quality"]
 
 
 def fundamental_from_pose(T_a_b, K_a, K_b) -> np.ndarray:
@@ -56,46 +43,6 @@ def sampson_distance(keypoints_a, keypoints_b, F) -> np.ndarray:
     numerator = np.abs(np.sum(xa * Fxb, 1))
     denominator = np.sqrt(Fxb[:, 0] ** 2 + Fxb[:, 1] ** 2 + Ftxa[:, 0] ** 2 + Ftxa[:, 1] ** 2)
     return numerator / np.maximum(denominator, 1e-300)
-
-
-def load_kitti06_pair(data, pair, size=None):
-    """One pair of :data:`KITTI06_PAIRS` from ``data`` (``../shared/data``).
-
-    size: (W, H) to resize both frames to (``data.resize_image``, INTER_AREA for a shrink), None
-    for the native 1226x370. Returns ``(image_a, image_b)`` (H, W, 3) uint8 RGB (grey frames
-    repeated into three channels), ``T_a_b`` (4, 4) float64 from ``poses/06.txt`` (the stereo
-    pair: translation ``(0.537, 0, 0)``, the left camera's right neighbour), ``K`` (3, 3) float64
-    for the returned size.
-    """
-    import pathlib
-
-    import cv2
-
-    from raumvo_jax.data import read_pose_file, resize_image
-    from raumvo_jax.geometry import camera
-
-    root = pathlib.Path(data) / "kitti_odometry"
-    label, file_a, file_b, frame_a, frame_b = pair
-    images = []
-    for name in (file_a, file_b):
-        bgr = cv2.imread(str(root / "frames_06" / name), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise FileNotFoundError(f"{root / 'frames_06' / name}: frame not found")
-        images.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-    native = (images[0].shape[1], images[0].shape[0])
-    calib = root / "calib" / "06_calib.txt"
-    K = camera.intrinsics_from_kitti_calib(calib, camera="P0")
-    if size is not None:
-        images = [resize_image(im, tuple(size)) for im in images]
-        K = camera.resize_intrinsics(K, native, tuple(size))
-    if frame_b is None:
-        P1 = camera.read_kitti_calib(calib)["P1"]
-        T_a_b = np.eye(4)
-        T_a_b[0, 3] = -P1[0, 3] / P1[0, 0]  # P1 = K [I | -b e_x]: b metres to the right
-    else:
-        T_w = read_pose_file(root / "poses" / "06.txt")
-        T_a_b = se3.relative(T_w[frame_a], T_w[frame_b])
-    return images[0], images[1], np.asarray(T_a_b, np.float64), np.asarray(K, np.float64)
 
 
 def match_quality(matches, T_a_b, K, *, confidence: float = 0.9, max_sampson_px: float = 1.0) -> dict:
