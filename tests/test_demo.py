@@ -80,6 +80,7 @@ def tiny_demo(tmp_path_factory):
     return out, summary
 
 
+@pytest.mark.slow
 def test_tiny_demo_reports_the_depth_of_both_checkpoints(tiny_demo):
     from raumvo_jax.data import open_kitti_sequence
     from raumvo_jax.odometry import network_frame
@@ -106,6 +107,7 @@ def test_tiny_demo_reports_the_depth_of_both_checkpoints(tiny_demo):
     assert summary["paths"]["depth strip"] == str(out / "depth_strip.png")
 
 
+@pytest.mark.slow
 def test_tiny_demo_writes_the_strip_at_three_frame_heights(tiny_demo):
     from raumvo_jax.data import open_kitti_sequence
 
@@ -118,6 +120,7 @@ def test_tiny_demo_writes_the_strip_at_three_frame_heights(tiny_demo):
     assert np.array_equal(strip[:H, :, ::-1], sequence.image(frame))  # the input on top, as it is
 
 
+@pytest.mark.slow
 def test_tiny_demos_epoch_records_hold_the_depth_errors(tiny_demo):
     out, _ = tiny_demo
     epochs = [json.loads(x) for x in (out / "checkpoint" / "metrics_epochs.jsonl").read_text().splitlines()]

@@ -364,6 +364,7 @@ def test_vmapped_grad_equals_batched_grad(scenes):
     np.testing.assert_allclose(per_pair[0], np.asarray(batched), rtol=1e-6, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_unrolled_adjoint_truncated_reaches_start_and_matches_finite_differences(scenes):
     fa, fb = _bearings(scenes)
     R0 = np.asarray(perturb_rotation(scenes.R_a_b, 2.0, np.random.default_rng(11)))

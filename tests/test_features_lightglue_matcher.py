@@ -196,6 +196,7 @@ def quality(request):
     return request.param, out
 
 
+@pytest.mark.slow
 def test_quality_confident_matches_fit_the_true_geometry(quality):
     _, by_pair = quality
     for label, q in by_pair.items():
@@ -203,6 +204,7 @@ def test_quality_confident_matches_fit_the_true_geometry(quality):
         assert q["inlier_fraction"] >= (0.90 if label.startswith("13-17") else 0.95), (label, q)
 
 
+@pytest.mark.slow
 def test_quality_plain_f2f_rotation_within_005_deg(quality, request):
     size, by_pair = quality
     if size == SMALL:
@@ -216,6 +218,7 @@ def test_quality_plain_f2f_rotation_within_005_deg(quality, request):
         assert q["f2f_rotation_error_deg"] <= 0.05, (label, q)
 
 
+@pytest.mark.slow
 def test_subpixel_keypoints_lower_the_rotation_error_on_kitti06(shared_data):
     """The refinement is what brings F2F's rotation down: on pair 13-14 at 640x192 (the worst pair
     with integer keypoints) the sub-pixel keypoints' plain F2F is closer to the truth."""

@@ -38,6 +38,7 @@ def test_notebook_is_stored_without_outputs(name):
             assert cell.get("outputs", []) == [] and cell.get("execution_count") is None, f"{name}: clear the outputs"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NAMES)
 def test_notebook_runs(name, monkeypatch, tmp_path):
     nbformat = pytest.importorskip("nbformat", reason="notebook tests need the test extra (pip install -e '.[test]')")

@@ -183,6 +183,7 @@ def _killed_at(world, workdir, point: str) -> None:
     assert result.returncode == -signal.SIGKILL, (point, result.returncode, result.stderr[-3000:])
 
 
+@pytest.mark.slow
 def test_killed_at_a_chain_of_points_the_run_ends_as_the_uninterrupted_one(world, reference, tmp_path):
     """Four kills in a row, then a run to the end: the outcome is the uninterrupted run's.
 
@@ -215,6 +216,7 @@ def _one_kill(world, workdir, point: str, expected: dict) -> str | None:
     return None
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("RAUMVO_CRASH_EVERY_POINT") != "1",
                     reason="a kill at every event of a run: ~70 runs (set RAUMVO_CRASH_EVERY_POINT=1)")
 def test_killed_at_every_event_the_run_ends_as_the_uninterrupted_one(world, reference, tmp_path):
@@ -236,6 +238,7 @@ def test_killed_at_every_event_the_run_ends_as_the_uninterrupted_one(world, refe
     assert failures == [], "\n".join(failures)
 
 
+@pytest.mark.slow
 def test_killed_at_a_random_instant_the_run_ends_as_the_uninterrupted_one(world, reference, tmp_path):
     """A real ``kill -9`` after a random delay (seeded), then a run to the end: the same outcome.
 

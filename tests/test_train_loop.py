@@ -56,6 +56,7 @@ def _state(workdir, config, kind="latest"):
     return restore_checkpoint(workdir, kind, template)
 
 
+@pytest.mark.slow
 def test_a_run_writes_config_metrics_and_checkpoints(full_run, config):
     workdir, summary = full_run
     assert summary["epoch"] == 2 and summary["step"] == 6 and summary["phase"] == 2 and summary["num_skipped"] == 0
@@ -74,6 +75,7 @@ def test_a_run_writes_config_metrics_and_checkpoints(full_run, config):
         assert (workdir / "checkpoints" / kind).is_dir()
 
 
+@pytest.mark.slow
 def test_resumed_run_ends_with_the_same_state(full_run, world, config, tmp_path):
     workdir, _ = full_run
     # stopped mid-epoch 0, then at the start of epoch 1 (after the phase switch), then to the end
@@ -96,6 +98,7 @@ def test_resumed_run_ends_with_the_same_state(full_run, world, config, tmp_path)
     assert [json.loads(x)["loss"] for x in full_log] == [json.loads(x)["loss"] for x in resumed_log]
 
 
+@pytest.mark.slow
 def test_load_model_predicts_with_the_checkpoint(full_run, config):
     workdir, _ = full_run
     model = load_model(workdir, "raumvo")
@@ -119,6 +122,7 @@ def test_load_model_predicts_with_the_checkpoint(full_run, config):
     assert load_model(workdir, "simple_mono_vo").which == "simple_mono_vo"
 
 
+@pytest.mark.slow
 def test_bad_inputs_are_refused_before_training(full_run, world, config, tmp_path):
     workdir, _ = full_run
     other = apply_overrides(config, ["optim.learning_rate=1e-3"])
@@ -138,6 +142,7 @@ def test_bad_inputs_are_refused_before_training(full_run, world, config, tmp_pat
         train(elsewhere, world, tmp_path / "run3", progress=False)
 
 
+@pytest.mark.slow
 def test_data_matcher_refuses_another_matchers_caches(world, config, tmp_path):
     """config data.matcher: the run takes caches of that matcher only, refused in one line before
     anything is written; the missing-cache message names the matcher to build with."""
@@ -162,6 +167,7 @@ def test_data_matcher_refuses_another_matchers_caches(world, config, tmp_path):
         apply_overrides(config, ["data.matcher='superglue'"])
 
 
+@pytest.mark.slow
 def test_cli_refuses_unknown_config_keys(world, tmp_path):
     result = subprocess.run([sys.executable, "-m", "raumvo_jax.cli", "train", "--config",
                              os.fspath(REPO / "experiments" / "configs" / "smoke.py"), "--data", os.fspath(world),
@@ -172,6 +178,7 @@ def test_cli_refuses_unknown_config_keys(world, tmp_path):
     assert not (tmp_path / "config.json").exists()
 
 
+@pytest.mark.slow
 def test_a_refused_config_leaves_nothing_in_the_run_folder(world, config, tmp_path):
     """A config edited in a script is validated by train() before anything is written; the
     corrected run then starts in the same folder (it is not refused as "another config")."""
@@ -299,6 +306,7 @@ _TWO_DEVICES = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.slow
 def test_two_devices_give_the_same_step_as_one(tmp_path):
     """Data parallel over 2 (forced host) devices == 1 device for the same global batch of 2 (one triplet per device; the shapes of the other step tests, so one compile)."""
     from test_train_step import random_batch
@@ -331,6 +339,7 @@ def test_two_devices_give_the_same_step_as_one(tmp_path):
     assert diffs.max() <= 2 * lr, diffs.max()
 
 
+@pytest.mark.slow
 def test_epoch_evaluation_is_the_odometry_of_the_cli_with_the_runs_settings(full_run, world, config, tmp_path):
     """The loop's per-epoch odometry (network alone and with F2F) = ``raumvo odometry`` on the same model.
 
