@@ -427,6 +427,7 @@ def test_robust_kernel_keeps_clean_solutions_and_reduces_outlier_error(scenes):
     assert np.median(e_robust) < 0.8 * np.median(e_plain), (e_robust, e_plain)
 
 
+@pytest.mark.slow
 def test_consensus_robust_mode_recovers_rotation_with_30_percent_outliers():
     """Random motion, 30% uniform outliers: the plain solve and session 1's
     Cauchy IRLS end degrees off; the consensus mode (8-point MSAC on the

@@ -347,6 +347,7 @@ def _frame(shared_data, file, size):
     return rgb if size is None else resize_image(rgb, size)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,file,size", PARITY, ids=[p[0] for p in PARITY])
 def test_parity_with_pytorch_reference(shared_data, name, file, size):
     variables = _real_variables()
@@ -367,6 +368,7 @@ def test_parity_with_pytorch_reference(shared_data, name, file, size):
     assert np.median(error) <= 3e-5 and error.max() <= 5e-4, (np.median(error), error.max())
 
 
+@pytest.mark.slow
 def test_parity_all_maxima_and_float64(shared_data):
     """Frame 12 at 640x192: the number of maxima with no budget, and the float64 network to 1e-8."""
     variables = _real_variables()

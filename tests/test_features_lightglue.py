@@ -429,6 +429,7 @@ def fixture_args(fx, k=None):
             fx["keypoints_b"][:k], fx["descriptors_b"][:k].astype(np.float32), np.ones(k, bool), size)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pair", ["12-13", "13-17"])
 def test_parity_with_reference_on_kitti06(disk_lightglue, pair):
     fx = load_fixture(pair)

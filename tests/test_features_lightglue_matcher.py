@@ -155,6 +155,7 @@ def test_blank_image_gives_no_matches(small):
     assert match_pair(blank, blank, small).num_matches == 0
 
 
+@pytest.mark.slow
 def test_matches_are_the_references_on_kitti06(shared_data):
     """End to end against the PyTorch pipeline: frames 12 and 13 at 640x192, 512 keypoints; the
     fixture holds the reference's DISK keypoints and LightGlue matches (how it was made:
@@ -247,6 +248,7 @@ class _WrongNetwork:
         return vectors
 
 
+@pytest.mark.slow
 def test_match_cli_and_odometry_with_disk_lightglue(tmp_path, capsys):
     from raumvo_jax import odometry
     from raumvo_jax.data import open_kitti_sequence, synthesize
@@ -270,6 +272,7 @@ def test_match_cli_and_odometry_with_disk_lightglue(tmp_path, capsys):
         assert np.all(err < 0.2), (source, err)  # the network's is about 2 degrees
 
 
+@pytest.mark.slow
 def test_f2f_learned_matches_experiment_scores_rotations(tmp_path):
     """experiments/f2f_learned_matches.py on a 5-frame world (SIFT, the cheap matcher): the JSON row,
     and its scoring gives 0 for the true rotations and the identity's error for none."""
