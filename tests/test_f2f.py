@@ -355,6 +355,7 @@ def test_gradients_match_finite_differences_through_pixels_intrinsics_weights(sc
         np.testing.assert_allclose(np.sum(grads[which] * d), fd, rtol=1e-4, atol=1e-8, err_msg=f"input {which}")
 
 
+@pytest.mark.slow
 def test_vmapped_grad_equals_batched_grad(scenes):
     """jit(vmap(grad)) per pair (the shared function) equals grad of the batched call."""
     fa, fb = (jnp.asarray(x) for x in _bearings(scenes))

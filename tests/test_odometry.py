@@ -281,6 +281,7 @@ def test_save_result_writes_kitti_tum_and_diagnostics_that_read_back(tmp_path):
         odometry.save_result(tmp_path / "out", res, timestamps=stamps[:3])
 
 
+@pytest.mark.slow
 def test_raumvo_mode_with_the_real_f2f_recovers_rotations_and_falls_back_without_matches():
     from raumvo_jax.f2f import synthetic
 

@@ -51,6 +51,7 @@ def test_phase_weights_follow_the_paper():
         phase_weights(config.loss, 3)
 
 
+@pytest.mark.slow
 def test_steps_update_parameters_and_lower_the_loss(setup):
     config, step, batch = setup
     state = _fresh_state(config)
@@ -78,6 +79,7 @@ def test_steps_update_parameters_and_lower_the_loss(setup):
     assert float(metrics["learning_rate"]) == pytest.approx(config.optim.learning_rate)
 
 
+@pytest.mark.slow
 def test_non_finite_batch_is_skipped_and_counted(setup):
     config, step, batch = setup
     state = _fresh_state(config)
@@ -95,6 +97,7 @@ def test_non_finite_batch_is_skipped_and_counted(setup):
     assert float(metrics["skipped"]) == 0.0 and int(state.num_skipped) == 1
 
 
+@pytest.mark.slow
 def test_learning_rate_is_state(setup):
     config, step, batch = setup
     state = _fresh_state(config)
@@ -111,6 +114,7 @@ def test_bad_batch_names_the_key(setup):
         step(state, {k: v for k, v in batch.items() if k != "keypoints_a"})
 
 
+@pytest.mark.slow
 def test_f2f_rotation_supervises_pure_rotation_pairs():
     """The rotation loss's mask is F2F's rotation_valid: a pair turning on the spot (no
     translation, so F2F's strict `success` is False) is supervised with F2F's rotation."""
