@@ -439,6 +439,7 @@ def test_parity_with_reference_on_kitti06(disk_lightglue, pair):
     assert (fx["matches0"] >= 0).sum() > 250  # a real pair: hundreds of matches to compare
 
 
+@pytest.mark.slow
 def test_parity_log_assignment_small_pair(disk_lightglue):
     fx, small = load_fixture("12-13"), load_fixture("12-13-small")
     args = [a[None] for a in fixture_args(fx, 128)]
@@ -452,6 +453,7 @@ def test_parity_log_assignment_small_pair(disk_lightglue):
     np.testing.assert_array_equal(np.asarray(out.matches1[0]), small["matches1"])
 
 
+@pytest.mark.slow
 def test_padding_invariance_with_real_weights(disk_lightglue):
     """In float64 padding changes nothing beyond rounding (a leak through the masks would show far
     above 1e-9). In float32 the reductions of another length round differently: 400 x 350
