@@ -429,6 +429,7 @@ def test_depth_modes_with_the_real_baselines_recover_metric_motion(mode, scale_s
                                0, atol=2e-3)
 
 
+@pytest.mark.slow
 def test_robust_f2f_setting_reaches_the_solve_and_resists_outliers():
     """30 % of the matches are outliers: the plain solve (the paper's) is pulled off, the consensus is not."""
     from raumvo_jax.f2f import synthetic
