@@ -108,6 +108,7 @@ def colour_frames(shared_data):
     return ColourFrames(a)
 
 
+@pytest.mark.slow
 def test_cache_records_the_settings_and_refuses_others(small, colour_frames, tmp_path):
     size = (96, 64)
     path = build_match_cache(tmp_path, "00", small, image_size=size, out_dir=tmp_path / "m", progress=False,
