@@ -355,6 +355,7 @@ def test_gradients_match_finite_differences_through_pixels_intrinsics_weights(sc
         np.testing.assert_allclose(np.sum(grads[which] * d), fd, rtol=1e-4, atol=1e-8, err_msg=f"input {which}")
 
 
+@pytest.mark.slow
 def test_vmapped_grad_equals_batched_grad(scenes):
     """jit(vmap(grad)) per pair (the shared function) equals grad of the batched call."""
     fa, fb = (jnp.asarray(x) for x in _bearings(scenes))
@@ -364,6 +365,7 @@ def test_vmapped_grad_equals_batched_grad(scenes):
     np.testing.assert_allclose(per_pair[0], np.asarray(batched), rtol=1e-6, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_unrolled_adjoint_truncated_reaches_start_and_matches_finite_differences(scenes):
     fa, fb = _bearings(scenes)
     R0 = np.asarray(perturb_rotation(scenes.R_a_b, 2.0, np.random.default_rng(11)))
@@ -426,6 +428,7 @@ def test_robust_kernel_keeps_clean_solutions_and_reduces_outlier_error(scenes):
     assert np.median(e_robust) < 0.8 * np.median(e_plain), (e_robust, e_plain)
 
 
+@pytest.mark.slow
 def test_consensus_robust_mode_recovers_rotation_with_30_percent_outliers():
     """Random motion, 30% uniform outliers: the plain solve and session 1's
     Cauchy IRLS end degrees off; the consensus mode (8-point MSAC on the

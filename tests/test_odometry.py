@@ -281,6 +281,7 @@ def test_save_result_writes_kitti_tum_and_diagnostics_that_read_back(tmp_path):
         odometry.save_result(tmp_path / "out", res, timestamps=stamps[:3])
 
 
+@pytest.mark.slow
 def test_raumvo_mode_with_the_real_f2f_recovers_rotations_and_falls_back_without_matches():
     from raumvo_jax.f2f import synthetic
 
@@ -428,6 +429,7 @@ def test_depth_modes_with_the_real_baselines_recover_metric_motion(mode, scale_s
                                0, atol=2e-3)
 
 
+@pytest.mark.slow
 def test_robust_f2f_setting_reaches_the_solve_and_resists_outliers():
     """30 % of the matches are outliers: the plain solve (the paper's) is pulled off, the consensus is not."""
     from raumvo_jax.f2f import synthetic
