@@ -28,7 +28,9 @@ import secrets
 __all__ = [
     "atomic_path",
     "atomic_write_text",
+    "atomic_write_bytes",
     "atomic_write_json",
+    "in_final_folder",
     "json_default",
     "make_temp_dir",
     "first_non_finite",
@@ -126,6 +128,24 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "w", encoding="utf-8") as f:
             f.write(text)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data) -> None:
+    """Write ``data`` (bytes-like) to ``path`` atomically, through Python's file object: a short
+    write is an ``OSError`` with errno naming ``path`` (``np.save`` on a file gives a bare
+    "N requested and M written", ``cv2.imwrite`` only False)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+
+
+def in_final_folder(exc: OSError, staging: str, final: str) -> OSError:
+    """``exc`` with a path inside the folder ``staging`` (:func:`make_temp_dir`) reported as the same
+    path inside ``final``, the folder it becomes: errors name what the user asked for."""
+    for name in (exc.filename, exc.filename2):
+        if exc.errno is not None and isinstance(name, str) and (name + os.sep).startswith(staging + os.sep):
+            return OSError(exc.errno, exc.strerror, final + name[len(staging):])
+    return exc
 
 
 def json_default(x):

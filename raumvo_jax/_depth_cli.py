@@ -22,12 +22,14 @@ done, so a failed run leaves nothing half written.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import os
 import shutil
-import tempfile
 
 import numpy as np
 
+from raumvo_jax._atomic import atomic_write_bytes, atomic_write_json, atomic_write_text, in_final_folder, make_temp_dir
 from raumvo_jax._errors import UserError
 from raumvo_jax.eval import depth as D
 
@@ -127,10 +129,30 @@ def _write_sequence(seq, model, folder: str, batch_size: int, progress: bool):
     for path, depth in zip(seq.paths, predictions):
         depth = D.resize_depth(depth, seq.image_size)  # Monodepth2: the disparity resized to the frame
         stem = os.path.join(folder, _stem(path))
-        np.save(stem + ".npy", depth.astype(np.float32))
-        if not cv2.imwrite(stem + "_disp.png", D.disparity_image(1.0 / depth)[..., ::-1]):
-            raise UserError(f"{stem}_disp.png: cannot write the disparity picture")
+        buffer = io.BytesIO()
+        np.save(buffer, depth.astype(np.float32))
+        atomic_write_bytes(stem + ".npy", buffer.getbuffer())
+        ok, png = cv2.imencode(".png", D.disparity_image(1.0 / depth)[..., ::-1])
+        if not ok:
+            raise UserError(f"{stem}_disp.png: cannot encode the disparity picture")
+        atomic_write_bytes(stem + "_disp.png", png.tobytes())
         yield depth
+
+
+def _sequence(seq, model, folder: str, gt_paths, args) -> dict | None:
+    """Depth maps of ``seq`` into ``folder``; their errors against ``gt_paths`` (None without)."""
+    depths = _write_sequence(seq, model, folder, args.batch_size, not args.no_progress)
+    if gt_paths is None:
+        for _ in depths:
+            pass
+        print(f"{seq.name}: {seq.num_frames} depth maps")
+        return None
+    errors = D.sequence_depth_errors(depths, (np.load(p) for p in gt_paths), scalings=SCALINGS_REPORTED,
+                                     min_depth=args.min_depth, max_depth=args.max_depth, crop=args.crop)
+    e = errors["median"]
+    print(f"{seq.name}: {seq.num_frames} depth maps; median scaling abs_rel {e['abs_rel']:.3f}, "
+          f"a1 {e['a1']:.3f}; sequence scaling abs_rel {errors['sequence_median']['abs_rel']:.3f}")
+    return errors
 
 
 def run(args) -> int:
@@ -146,25 +168,19 @@ def run(args) -> int:
 
     model = load_model_for_command(args.checkpoint, args.which, depth_for="")
 
-    os.makedirs(args.out, exist_ok=True)
+    created = not os.path.lexists(args.out)
     done: list[tuple[str, str]] = []  # (temporary folder, final folder)
     metrics = {}
     try:
         for seq, gt_paths in sources:
-            tmp = tempfile.mkdtemp(prefix=f".{seq.name}.", suffix=".tmp", dir=args.out)
-            done.append((tmp, os.path.join(args.out, seq.name)))
-            depths = _write_sequence(seq, model, tmp, args.batch_size, not args.no_progress)
-            if gt_paths is None:
-                for _ in depths:
-                    pass
-                print(f"{seq.name}: {seq.num_frames} depth maps")
-                continue
-            errors = D.sequence_depth_errors(depths, (np.load(p) for p in gt_paths), scalings=SCALINGS_REPORTED,
-                                             min_depth=args.min_depth, max_depth=args.max_depth, crop=args.crop)
-            metrics[seq.name] = errors
-            e = errors["median"]
-            print(f"{seq.name}: {seq.num_frames} depth maps; median scaling abs_rel {e['abs_rel']:.3f}, "
-                  f"a1 {e['a1']:.3f}; sequence scaling abs_rel {errors['sequence_median']['abs_rel']:.3f}")
+            final = os.path.join(args.out, seq.name)
+            tmp = make_temp_dir(final)  # errors name the final folder, never the temporary one
+            done.append((tmp, final))
+            try:
+                metrics[seq.name] = _sequence(seq, model, tmp, gt_paths, args)
+            except OSError as exc:
+                raise in_final_folder(exc, tmp, final) from exc
+        metrics = {name: errors for name, errors in metrics.items() if errors is not None}
         for tmp, final in done:
             if os.path.isdir(final):
                 shutil.rmtree(final)
@@ -173,10 +189,11 @@ def run(args) -> int:
     finally:
         for tmp, _ in done:
             shutil.rmtree(tmp, ignore_errors=True)
+        if done and created:
+            with contextlib.suppress(OSError):
+                os.rmdir(args.out)  # a failed run leaves no folder it made (only if empty)
 
     if metrics:
-        from raumvo_jax._atomic import atomic_write_json, atomic_write_text
-
         report = {"checkpoint": os.path.abspath(args.checkpoint), "which": args.which, "crop": args.crop,
                   "min_depth": args.min_depth, "max_depth": args.max_depth, "sequences": metrics,
                   "protocol": "Eigen et al. 2014 errors as Monodepth2's evaluate_depth.py (means over images); "

@@ -38,17 +38,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    """Check the config (and that it fits the machine), lock ``--workdir``, train, plot."""
+    import contextlib
+
     from raumvo_jax import configs
     from raumvo_jax._epoch_eval import train_evaluated
     from raumvo_jax.train import distributed
+    from raumvo_jax.train._lock import hold_run_folder
     from raumvo_jax.train.loop import plot_run
+    from raumvo_jax.train.preflight import check_memory
 
     config = configs.load(args.config, args.overrides)
     if args.distributed:
-        distributed.initialize()
-    summary = train_evaluated(config, args.data, args.workdir, overwrite=args.overwrite,
-                              progress=not args.no_progress)
-    if distributed.is_primary():
-        summary["plots"] = plot_run(args.workdir)
+        distributed.initialize()  # before jax sees its devices (check_memory)
+    check_memory(config, configs.source_of(args.config))
+    primary = distributed.is_primary()
+    with hold_run_folder(args.workdir) if primary else contextlib.nullcontext():  # one run per folder
+        summary = train_evaluated(config, args.data, args.workdir, overwrite=args.overwrite,
+                                  progress=not args.no_progress)
+        if primary:
+            summary["plots"] = plot_run(args.workdir)
+    if primary:
         print(json.dumps(summary))
     return 0
+
+
+def resume_hint(args) -> str:
+    """Where a stopped run goes on (``raumvo`` prints it after ``interrupted`` / ``terminated``)."""
+    import os
+
+    from raumvo_jax.train.checkpoint import latest_step
+
+    step = latest_step(args.workdir, "latest") if os.path.isdir(args.workdir) else None
+    if step is None:
+        return f"no checkpoint in {args.workdir} yet: the same command starts the run again"
+    return (f"the same command resumes from step {step} "
+            f"({os.path.join(args.workdir, 'checkpoints', 'latest')}; later steps are trained again)")

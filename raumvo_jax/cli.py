@@ -15,10 +15,14 @@ that subcommand runs, so ``raumvo --help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import importlib
 import os
+import signal
 import sys
+import threading
+import warnings
 
 from raumvo_jax._errors import UserError  # noqa: F401  (re-exported: raumvo_jax.cli.UserError)
 from raumvo_jax._version import __version__
@@ -45,14 +49,22 @@ OUTPUTS = {
     "evaluate": lambda a: [a.out],
     "demo": lambda a: [a.out],
     "depth": lambda a: [a.out],
+    "weights": lambda a: [_weights_dir()],
 }
 
 
+def _weights_dir():
+    from raumvo_jax.features.weights import weights_dir
+
+    return weights_dir()
+
+
 def _outputs(name: str, args) -> list:
-    """The output paths of ``raumvo NAME`` (empty if its arguments changed shape)."""
+    """The output paths of ``raumvo NAME`` (empty for a command without outputs, or if its
+    arguments changed shape)."""
     try:
-        return [p for p in OUTPUTS[name](args) if p is not None]
-    except AttributeError:
+        return [p for p in OUTPUTS.get(name, lambda a: [])(args) if p is not None]
+    except (AttributeError, KeyError, ValueError, OSError):  # never let the error handler fail
         return []
 
 
@@ -102,28 +114,110 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(BaseException):
+    """SIGTERM or SIGHUP arrived: raised in the main thread so that ``finally`` blocks and
+    ``with`` exits run (locks released, temporary files removed) before the one-line message.
+    A ``BaseException``, so no ``except Exception`` on the way swallows it."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _stop_signals():
+    """Within the block SIGTERM and SIGHUP raise :class:`Terminated` (where their handler is the
+    default one and this is the main thread: ``nohup``'s ignored SIGHUP stays ignored)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Terminated(signum)
+
+    previous = {}
+    for signum in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if signum is not None and signal.getsignal(signum) is signal.SIG_DFL:
+            previous[signum] = signal.signal(signum, handler)
+    try:
+        yield
+    finally:
+        for signum, old in previous.items():
+            signal.signal(signum, old)
+
+
+def _is_notice(category) -> bool:
+    """The project's own warnings (notes about the input, e.g. ``EvaluationNotice``)."""
+    return issubclass(category, UserWarning) and category.__module__.startswith("raumvo_jax")
+
+
+@contextlib.contextmanager
+def _one_line_warnings(command: str):
+    """The project's warnings print as ``raumvo CMD: note: MESSAGE`` (one line, no source line);
+    other libraries' warnings keep Python's format."""
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if not _is_notice(category):
+            return shown(message, category, filename, lineno, file, line)
+        text = " ".join(str(message).split())
+        kind = "note" if "Notice" in category.__name__ else "warning"
+        print(f"raumvo {command}: {kind}: {text}", file=sys.stderr if file is None else file, flush=True)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = shown
+
+
+def _stopped_line(command: str, module, args, exc: BaseException) -> str:
+    """``raumvo CMD: interrupted`` / ``terminated (SIGTERM)``, with the command's resume hint
+    (``module.resume_hint(args)``, e.g. ``raumvo train``'s last checkpoint) when it has one."""
+    if isinstance(exc, Terminated):
+        what = f"terminated ({signal.Signals(exc.signum).name})"
+    else:
+        what = "interrupted"
+    hint = getattr(module, "resume_hint", None)
+    if hint is not None:
+        try:
+            text = hint(args)
+        except Exception:  # noqa: BLE001 (the hint is a courtesy: never a second traceback)
+            text = None
+        if text:
+            what += f"; {text}"
+    return f"raumvo {command}: {what}"
+
+
+def _run_command(command: str, argv: list[str]) -> int:
+    """Parse and run ``raumvo COMMAND ARGV``: every failure caused by the input is one line, exit 2."""
+    module = importlib.import_module(COMMANDS[command][0])
+    sub = argparse.ArgumentParser(prog=f"raumvo {command}", description=COMMANDS[command][1])
+    module.add_arguments(sub)
+    args = sub.parse_args(argv)
+    try:
+        with _stop_signals(), _one_line_warnings(command):
+            return int(module.run(args) or 0)
+    except (UserError, ValueError, OSError) as exc:
+        if os.environ.get("RAUMVO_DEBUG"):
+            raise
+        if isinstance(exc, OSError):
+            message = os_error_line(exc, _outputs(command, args))
+        else:
+            lines = str(exc).strip().splitlines()  # a library's message of many lines: its first
+            message = lines[0] if lines else type(exc).__name__
+        print(f"raumvo {command}: error: {message}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, Terminated) as exc:
+        print(_stopped_line(command, module, args, exc), file=sys.stderr)
+        return 128 + exc.signum if isinstance(exc, Terminated) else 130
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if argv and argv[0] in COMMANDS:
-        module = importlib.import_module(COMMANDS[argv[0]][0])
-        sub = argparse.ArgumentParser(prog=f"raumvo {argv[0]}", description=COMMANDS[argv[0]][1])
-        module.add_arguments(sub)
-        args = sub.parse_args(argv[1:])
-        try:
-            return int(module.run(args) or 0)
-        except (UserError, ValueError, OSError) as exc:
-            if os.environ.get("RAUMVO_DEBUG"):
-                raise
-            if isinstance(exc, OSError):
-                message = os_error_line(exc, _outputs(argv[0], args))
-            else:
-                message = str(exc)
-            print(f"raumvo {argv[0]}: error: {message}", file=sys.stderr)
-            return 2
-        except KeyboardInterrupt:
-            print(f"raumvo {argv[0]}: interrupted", file=sys.stderr)
-            return 130
+        return _run_command(argv[0], argv[1:])
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

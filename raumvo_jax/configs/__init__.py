@@ -33,7 +33,7 @@ from ml_collections import ConfigDict
 from raumvo_jax.configs._schema import SCHEMA, SECTIONS, Field
 
 __all__ = ["ConfigError", "PACKAGED", "load", "validate", "apply_overrides", "read_json", "to_json", "to_dict",
-           "flatten"]
+           "flatten", "source_of"]
 
 PACKAGED = ("paper", "cpu_small", "smoke")
 
@@ -138,12 +138,21 @@ def validate(config, source: str = "config") -> ConfigDict:
         for section in sections:
             node = node.setdefault(section, {})
         node[last] = value
-    if not out["model"]["min_depth"] < out["model"]["max_depth"]:
-        raise ConfigError(f"{source}: model.max_depth: must be > model.min_depth {out['model']['min_depth']!r}, "
-                          f"got {out['model']['max_depth']!r}")
+    _check_together(out, source)
     result = ConfigDict(out)
     result.lock()
     return result
+
+
+def _check_together(out: dict, source: str) -> None:
+    """The rules between keys: ``(key, limit key, relation)``, each one line naming both keys."""
+    rules = (("model.max_depth", "model.min_depth", ">"),
+             ("train.batch_size", "train.samples_per_epoch", "<="),  # an epoch holds at least one batch
+             ("f2f.min_matches", "data.max_matches", "<="))  # else no pair ever reaches F2F
+    for key, other, relation in rules:
+        value, limit = (out[k.split(".")[0]][k.split(".")[1]] for k in (key, other))
+        if not (value > limit if relation == ">" else value <= limit):
+            raise ConfigError(f"{source}: {key}: must be {relation} {other} {limit!r}, got {value!r}")
 
 
 # ----------------------------------------------------------------------------- overrides
@@ -246,21 +255,36 @@ def _run_config_file(path: str):
             spec.loader.exec_module(module)
         except SyntaxError as exc:
             raise ConfigError(f"{path}: line {exc.lineno}: syntax error: {exc.msg}") from None
-        except Exception as exc:  # noqa: BLE001 - any failure of the user's file is reported as one line
-            raise ConfigError(f"{path}: running the file raised {_one_line(exc)}") from None
+        except (Exception, SystemExit) as exc:  # noqa: BLE001 - any failure of the user's file is one line
+            raise ConfigError(f"{path}: running the file {_failed(exc)}") from None
         if not callable(getattr(module, "get_config", None)):
             raise ConfigError(f"{path}: defines no get_config()")
         try:
             return module.get_config()
-        except Exception as exc:  # noqa: BLE001
-            raise ConfigError(f"{path}: get_config() raised {_one_line(exc)}") from None
+        except (Exception, SystemExit) as exc:  # noqa: BLE001
+            raise ConfigError(f"{path}: get_config() {_failed(exc)}") from None
     finally:
         sys.path.remove(folder)
+
+
+def _failed(exc: BaseException) -> str:
+    """What the user's code did: ``raised ValueError: ...`` or ``called sys.exit(0)`` (a config that
+    exits must not end the command silently with its status)."""
+    if isinstance(exc, SystemExit):
+        return f"called sys.exit({exc.code!r}) instead of returning a config"
+    return f"raised {_one_line(exc)}"
 
 
 def _one_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+def source_of(name_or_path) -> str:
+    """The file a config comes from, as :func:`load`'s messages name it: ``raumvo_jax/configs/NAME.py``
+    for a packaged name, else the path as given."""
+    text = os.fspath(name_or_path)
+    return f"raumvo_jax/configs/{text}.py" if text in PACKAGED else text
 
 
 def load(name_or_path, overrides: Iterable[str] = ()) -> ConfigDict:
@@ -271,11 +295,10 @@ def load(name_or_path, overrides: Iterable[str] = ()) -> ConfigDict:
     from ``raumvo_jax.configs.paper.get_config()``). Raises :class:`ConfigError`.
     """
     text = os.fspath(name_or_path)
+    source = source_of(text)
     if text in PACKAGED:
-        source = f"raumvo_jax/configs/{text}.py"
         config = importlib.import_module(f"raumvo_jax.configs.{text}").get_config()
     elif text.endswith(".py") or os.sep in text or "/" in text:
-        source = text
         config = _run_config_file(text)
     else:
         raise ConfigError(f"config {text!r}: neither a packaged config ({', '.join(PACKAGED)})"

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
-__all__ = ["Field", "SCHEMA", "SECTIONS"]
+__all__ = ["Field", "SCHEMA", "SECTIONS", "MAX_IMAGE_SIDE"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +56,25 @@ def _all_positive(v):
     return None if all(x > 0 for x in v) else "entries must be > 0"
 
 
+MAX_IMAGE_SIDE = 8192
+"""The largest ``data.image_size`` side accepted (pixels): above KITTI (1242x375) and Cityscapes
+(2048x1024) at full resolution; what fits the machine is checked by ``raumvo train`` itself
+(:func:`raumvo_jax.train.preflight.check_memory`)."""
+
+
+def _network_size(v):
+    """(W, H) of the networks' input: both multiples of 32 (the encoder halves the size five times
+    and the decoder's skip connections must line up), each at most :data:`MAX_IMAGE_SIDE`."""
+    if not all(x > 0 for x in v):
+        return "entries must be > 0"
+    if any(x % 32 for x in v):
+        up = [-(-x // 32) * 32 for x in v]
+        return f"entries must be multiples of 32 (the networks halve the size five times), e.g. {up}, got {v!r}"
+    if max(v) > MAX_IMAGE_SIDE:
+        return f"entries must be at most {MAX_IMAGE_SIDE}, got {v!r}"
+    return None
+
+
 def _robust(v):
     from raumvo_jax.f2f import check_robust
 
@@ -85,7 +104,7 @@ _INT, _FLOAT, _BOOL, _STR = int, float, bool, str
 SCHEMA: dict[str, Field] = {
     "name": Field(_STR),
     "seed": Field(_INT, check=_at_least(0)),
-    "data.image_size": Field(_INT, list_of=True, length=2, check=_all_positive),
+    "data.image_size": Field(_INT, list_of=True, length=2, check=_network_size),
     "data.train_sequences": Field(_STR, optional=True, list_of=True, check=_non_empty),
     "data.test_sequences": Field(_STR, optional=True, list_of=True),
     "data.matches": Field(_STR, optional=True),
@@ -95,6 +114,7 @@ SCHEMA: dict[str, Field] = {
     "data.augment": Field(_BOOL),
     "data.flip": Field(_BOOL),
     "data.stride": Field(_INT, check=_at_least(1)),
+    "data.min_matched_fraction": Field(_FLOAT, check=_unit),
     "model.min_depth": Field(_FLOAT, check=_positive),
     "model.max_depth": Field(_FLOAT, check=_positive),
     "model.dtype": Field(_STR, check=_choice("float32", "bfloat16")),

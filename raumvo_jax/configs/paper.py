@@ -24,6 +24,8 @@ def get_config() -> ConfigDict:
             "augment": True,                   # Monodepth2 colour jitter
             "flip": True,                      # horizontal flip (p = 0.5)
             "stride": 1,
+            "min_matched_fraction": 0.5,       # phase 2 refused when fewer of the cached pairs have
+                                               # f2f.min_matches confident matches (0: never refused)
         },
         "model": {
             "min_depth": 0.1,

@@ -30,7 +30,7 @@ import shutil
 import sys
 import warnings
 
-from raumvo_jax._atomic import atomic_write_json, check_finite_json, make_temp_dir
+from raumvo_jax._atomic import atomic_write_json, check_finite_json, in_final_folder, make_temp_dir
 from raumvo_jax._errors import UserError
 from raumvo_jax.eval.align import ALIGNMENTS
 from raumvo_jax.eval.kitti_metrics import TRAIN_SEQUENCES, average_metrics, evaluate_sequence_detailed
@@ -117,6 +117,17 @@ def _load(args) -> dict:
     return loaded
 
 
+def _evaluate_one(args, name: str, gt, frames, pred):
+    """:func:`evaluate_sequence_detailed` of one sequence; a trajectory it cannot evaluate (all
+    positions equal: no scale to align) is one line naming the prediction's file."""
+    try:
+        return evaluate_sequence_detailed(gt, pred, args.align, frames=frames)
+    except ValueError as exc:
+        path = os.path.join(args.pred, f"{name}.txt")
+        reason = str(exc).split(": ", 1)[-1] if str(exc).startswith("align") else str(exc)
+        raise UserError(f"{path}: cannot evaluate sequence {name} with --align {args.align} ({reason})") from None
+
+
 def _write_outputs(staging: str, metrics: dict, details: dict, loaded: dict, plots: bool) -> None:
     atomic_write_json(os.path.join(staging, "metrics.json"), metrics, sort_keys=False, allow_nan=False)
     write_tables(metrics, staging)
@@ -172,14 +183,6 @@ def _move_into(staging: str, out_dir: str) -> None:
     shutil.rmtree(staging)
 
 
-def _in_out_dir(exc: OSError, staging: str, out_dir: str) -> OSError:
-    """``exc`` with a path inside the staging folder reported as the same path inside OUT_DIR."""
-    for name in (exc.filename, exc.filename2):
-        if exc.errno is not None and isinstance(name, str) and (name + os.sep).startswith(staging + os.sep):
-            return OSError(exc.errno, exc.strerror, out_dir + name[len(staging):])
-    return exc
-
-
 def run(args) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -188,8 +191,7 @@ def run(args) -> int:
         from tqdm import tqdm
 
         for name in tqdm(list(loaded), desc="evaluate", unit="seq", disable=None, leave=False):
-            gt, frames, pred, _ = loaded[name]
-            details[name] = evaluate_sequence_detailed(gt, pred, args.align, frames=frames)
+            details[name] = _evaluate_one(args, name, *loaded[name][:3])
     for w in caught:
         kind = "note" if issubclass(w.category, EvaluationNotice) else "warning"
         _note(f"{kind}: {w.message}")
@@ -208,7 +210,7 @@ def run(args) -> int:
         _write_outputs(staging, metrics, details, loaded, plots=not args.no_plots)
         _move_into(staging, out_dir)
     except OSError as exc:
-        raise _in_out_dir(exc, staging, out_dir) from exc
+        raise in_final_folder(exc, staging, out_dir) from exc
     finally:
         if os.path.exists(staging):
             shutil.rmtree(staging)

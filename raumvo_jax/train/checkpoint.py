@@ -45,7 +45,7 @@ from raumvo_jax.train.crash_points import crash_point
 from raumvo_jax.train.distributed import host_value
 from raumvo_jax.train.state import TrainState
 
-__all__ = ["CHECKPOINT_KINDS", "state_to_tree", "tree_to_state", "save_checkpoint", "restore_checkpoint",
+__all__ = ["CHECKPOINT_KINDS", "CheckpointError", "state_to_tree", "tree_to_state", "save_checkpoint", "restore_checkpoint",
            "latest_step", "discard_after", "write_run_config", "read_run_config"]
 
 CHECKPOINT_KINDS = ("latest", "simple_mono_vo", "raumvo")
@@ -124,18 +124,84 @@ def discard_after(run_dir, step: int) -> list[str]:
     return removed
 
 
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be restored: one line naming its folder, its kind and what is wrong."""
+
+
+def _dotted(path) -> str:
+    """``params.depth.encoder.conv1.kernel`` of a ``jax.tree_util`` key path."""
+    return ".".join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path)
+
+
+def _check_items(folder: pathlib.Path, kind: str) -> None:
+    """Both items of a committed step are there, each with the file orbax reads first."""
+    for item, first in (("state", "manifest.ocdbt"), ("meta", "metadata")):
+        if not (folder / item).is_dir():
+            raise CheckpointError(f"{folder}: damaged '{kind}' checkpoint: its '{item}' item is missing "
+                                  f"(no folder {folder / item})")
+        if not (folder / item / first).is_file():
+            raise CheckpointError(f"{folder}: damaged '{kind}' checkpoint: its '{item}' item has no {first}")
+
+
+def _check_shapes(abstract: dict, folder: pathlib.Path, kind: str) -> None:
+    """The stored networks' arrays against the template's (the run's config.json): one line for
+    the first array that is missing or of another shape, before orbax is asked to restore them."""
+    from etils import epath
+
+    try:
+        stored = ocp.PyTreeCheckpointHandler().metadata(epath.Path(folder / "state"))
+        stored = getattr(stored, "tree", stored)
+        have = {_dotted(p): leaf for p, leaf in jax.tree_util.tree_flatten_with_path(stored)[0]}
+    except Exception:  # noqa: BLE001 (unreadable metadata: the restore names what is wrong)
+        return
+    for path, want in jax.tree_util.tree_flatten_with_path({k: abstract[k] for k in ("params", "batch_stats")})[0]:
+        key = _dotted(path)
+        shape = tuple(getattr(have.get(key), "shape", None) or ()) if key in have else None
+        if shape is None or shape != tuple(want.shape):
+            found = "has no such array" if shape is None else f"holds shape {shape}"
+            raise CheckpointError(f"{folder}: '{kind}' checkpoint: {key} {found}, the run's config.json describes "
+                                  f"{tuple(want.shape)}: another network (config model.*) than the one saved")
+
+
+def _what_failed(message: str, folder: pathlib.Path) -> str:
+    """What an orbax / tensorstore error of a restore says is wrong, in a few words: a path
+    inside ``folder`` that does not exist, or the array whose data could not be read."""
+    import re
+
+    for path in re.findall(r"(/[^\s'\"\],]+)", message):
+        if path.startswith(os.fspath(folder)) and not os.path.exists(path):
+            return f"missing file {os.path.relpath(path, folder)}"
+    array = re.search(r"'path': '([\w.]+)/'", message)
+    if array:
+        return (f"the data of {array.group(1)} cannot be read (a file of state/ocdbt.process_*/d/ "
+                f"is missing or damaged)")
+    lines = message.strip().splitlines()
+    return lines[0][:300] if lines else "unreadable"
+
+
 def restore_checkpoint(run_dir, kind: str, template: TrainState):
     """``(state, meta)`` of checkpoint ``kind``; ``template`` gives the tree structure, shapes and ``tx``.
 
-    The template may be abstract (``jax.eval_shape`` of :func:`create_train_state`).
+    The template may be abstract (``jax.eval_shape`` of :func:`create_train_state`). A damaged
+    checkpoint (an item or a data file missing, arrays of another network) is one
+    :class:`CheckpointError` line naming the step's folder, the kind and what is wrong.
     """
     step = latest_step(run_dir, kind)
     if step is None:
         raise FileNotFoundError(f"{os.fspath(run_dir)}: no '{kind}' checkpoint in checkpoints/{kind}")
+    folder = pathlib.Path(run_dir).absolute() / "checkpoints" / kind / str(step)
+    _check_items(folder, kind)
     abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state_to_tree(template))
+    _check_shapes(abstract, folder, kind)
     with _manager(run_dir, kind) as manager:
-        restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                                 meta=ocp.args.JsonRestore()))
+        try:
+            restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
+                                                                     meta=ocp.args.JsonRestore()))
+        except Exception as exc:  # noqa: BLE001 (orbax and tensorstore errors: many lines, many types)
+            if os.environ.get("RAUMVO_DEBUG"):
+                raise
+            raise CheckpointError(f"{folder}: damaged '{kind}' checkpoint: "
+                                  f"{_what_failed(str(exc) or type(exc).__name__, folder)}") from None
     return tree_to_state(restored["state"], template), dict(restored["meta"])
 
 

@@ -35,6 +35,7 @@ import jax
 from raumvo_jax import configs
 from raumvo_jax._atomic import atomic_write_text
 from raumvo_jax.train import distributed
+from raumvo_jax.train._matched import check_matched_pairs
 from raumvo_jax.train.checkpoint import (discard_after, latest_step, restore_checkpoint, save_checkpoint,
                                          write_run_config)
 from raumvo_jax.train.crash_points import crash_point
@@ -132,10 +133,12 @@ def _prepare_workdir(workdir: pathlib.Path, config, overwrite: bool) -> bool:
 
 
 def _truncate_log(path: pathlib.Path, key: str, last: int) -> None:
-    """Keep the records of ``path`` (JSON lines) whose ``key`` is at most ``last``; drop the rest.
+    """Keep the records of ``path`` (JSON lines) whose ``key`` is at most ``last``, one per ``key``
+    (the last written) in ``key`` order; drop the rest.
 
-    The records written after the checkpoint being resumed (they will be written again), and a
-    last line without its newline (a write cut by a kill). Rewritten atomically, so a kill
+    The records written after the checkpoint being resumed (they will be written again), a
+    last line without its newline (a write cut by a kill), and the repeats two runs writing
+    into one folder at once left (before ``raumvo train`` locked its folder). Rewritten atomically, so a kill
     here leaves the old file or the new one.
     """
     if not path.is_file():
@@ -144,7 +147,7 @@ def _truncate_log(path: pathlib.Path, key: str, last: int) -> None:
     lines = text.splitlines(keepends=True)
     if lines and not lines[-1].endswith("\n"):
         lines.pop()
-    kept = []
+    kept = {}
     for number, line in enumerate(lines, 1):
         if not line.strip():
             continue
@@ -154,9 +157,10 @@ def _truncate_log(path: pathlib.Path, key: str, last: int) -> None:
             raise TrainingError(f"{path}: line {number} is not a JSON record ({exc.msg}); "
                                 f"a kill only cuts the last line: repair or remove it") from None
         if record.get(key, -1) <= last:
-            kept.append(line)
-    if "".join(kept) != text:
-        atomic_write_text(path, "".join(kept))
+            kept[record.get(key, -1)] = line  # one per step / epoch: the last written (two runs at once)
+    kept = "".join(line for _, line in sorted(kept.items()))
+    if kept != text:
+        atomic_write_text(path, kept)
 
 
 def _append_record(log, record: dict) -> None:
@@ -368,6 +372,14 @@ def train(config, data_root, workdir, *, evaluate: Callable | None = None, data=
     if config.train.batch_size % mesh.devices.size:
         raise TrainingError(f"config train.batch_size {config.train.batch_size} does not divide over "
                             f"{mesh.devices.size} devices")
+    check_matched_pairs(caches, config)
+    # the loader checks the data against the config: before anything is written
+    loader = TripletLoader(sequences, batch_size=distributed.process_batch_size(config.train.batch_size),
+                           image_size=tuple(config.data.image_size),
+                           samples_per_epoch=distributed.process_batch_size(config.train.samples_per_epoch),
+                           seed=distributed.process_seed(config.seed), augment=config.data.augment,
+                           flip=config.data.flip, matches=caches, max_matches=config.data.max_matches,
+                           confidence_threshold=config.data.match_threshold, num_workers=config.train.num_workers)
     primary = distributed.is_primary()
     if primary:  # one writer of config.json and the logs; the other processes wait for it
         resume = _prepare_workdir(workdir, config, overwrite)
@@ -376,12 +388,6 @@ def train(config, data_root, workdir, *, evaluate: Callable | None = None, data=
         resume = latest_step(workdir, "latest") is not None
     progress = progress and primary
 
-    loader = TripletLoader(sequences, batch_size=distributed.process_batch_size(config.train.batch_size),
-                           image_size=tuple(config.data.image_size),
-                           samples_per_epoch=distributed.process_batch_size(config.train.samples_per_epoch),
-                           seed=distributed.process_seed(config.seed), augment=config.data.augment,
-                           flip=config.data.flip, matches=caches, max_matches=config.data.max_matches,
-                           confidence_threshold=config.data.match_threshold, num_workers=config.train.num_workers)
     steps_log = epochs_log = None
     try:
         state, meta = _initial_state(config, workdir, resume, loader, primary)

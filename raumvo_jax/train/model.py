@@ -22,7 +22,8 @@ import numpy as np
 from raumvo_jax._errors import UserError
 from raumvo_jax.configs import to_json
 from raumvo_jax.nets import disparity_to_depth
-from raumvo_jax.train.checkpoint import CHECKPOINT_KINDS, latest_step, read_run_config, restore_checkpoint
+from raumvo_jax.train.checkpoint import (CHECKPOINT_KINDS, CheckpointError, latest_step, read_run_config,
+                                         restore_checkpoint)
 from raumvo_jax.train.state import abstract_train_state, make_models
 
 __all__ = ["Model", "load_model", "load_model_for_command", "model_from_state"]
@@ -120,8 +121,8 @@ def load_model(checkpoint_dir, which: str = "raumvo") -> Model:
 def load_model_for_command(checkpoint_dir, which: str, *, depth_for: str | None = None) -> Model:
     """:func:`load_model` for a command's ``--checkpoint``: a bad folder is one :class:`UserError` line.
 
-    A missing folder or checkpoint kind keeps :func:`load_model`'s ``FileNotFoundError`` (its message
-    names the folder, and the CLI prints it as one line). Anything else a foreign or damaged folder
+    A missing folder or checkpoint kind keeps :func:`load_model`'s ``FileNotFoundError``, a damaged
+    checkpoint its ``CheckpointError`` (their messages name the folder; the CLI prints them as one line). Anything else a foreign or damaged folder
     raises (orbax and flax errors are not ``ValueError``s) becomes ``--checkpoint DIR: not a usable
     `raumvo train` run (FIRST LINE)``; ``RAUMVO_DEBUG=1`` re-raises it instead. ``depth_for``: when
     not None the model must have a depth network; a non-empty value names the option that needs it
@@ -129,7 +130,7 @@ def load_model_for_command(checkpoint_dir, which: str, *, depth_for: str | None 
     """
     try:
         model = load_model(checkpoint_dir, which)
-    except FileNotFoundError:
+    except (FileNotFoundError, CheckpointError):  # their one line names the folder and what is wrong
         raise
     except Exception as exc:  # noqa: BLE001 (any failure of a foreign folder is the user's input)
         if os.environ.get("RAUMVO_DEBUG"):
