@@ -46,12 +46,12 @@ def run(args) -> int:
     from raumvo_jax.train import distributed
     from raumvo_jax.train._lock import hold_run_folder
     from raumvo_jax.train.loop import plot_run
-    from raumvo_jax.train.preflight import check_memory
+    from raumvo_jax.train.preflight import check_run
 
     config = configs.load(args.config, args.overrides)
     if args.distributed:
-        distributed.initialize()  # before jax sees its devices (check_memory)
-    check_memory(config, configs.source_of(args.config))
+        distributed.initialize()  # before jax sees its devices (check_run)
+    check_run(config, configs.source_of(args.config))
     primary = distributed.is_primary()
     with hold_run_folder(args.workdir) if primary else contextlib.nullcontext():  # one run per folder
         summary = train_evaluated(config, args.data, args.workdir, overwrite=args.overwrite,

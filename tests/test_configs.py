@@ -70,6 +70,13 @@ def test_overrides_are_parsed_by_the_fields_type():
     ("--config.data.image_size=64,32,3", "data.image_size: expected list of 2 int, got 3 entries"),
     ("--config.model.max_depth=0.05", "model.max_depth: must be > model.min_depth 0.1, got 0.05"),
     ("--config.train.batch_size", "must look like --config.key=value"),
+    # issue 22: what failed later, naming neither key nor file
+    ("--config.data.image_size=[63,31]", "data.image_size: entries must be multiples of 32 (the networks halve the "
+                                         "size five times), e.g. [64, 32], got [63, 31]"),
+    ("--config.data.image_size=[100000,100000]", "data.image_size: entries must be at most 8192"),
+    ("--config.data.image_size=[0,32]", "data.image_size: entries must be > 0"),
+    ("--config.f2f.min_matches=64", "f2f.min_matches: must be <= data.max_matches 32, got 64"),
+    ("--config.data.min_matched_fraction=1.5", "data.min_matched_fraction: must be in [0, 1], got 1.5"),
 ])
 def test_each_bad_override_is_one_line_naming_the_key_and_the_file(override, message):
     with pytest.raises(ConfigError) as info:
@@ -102,6 +109,10 @@ START = "from raumvo_jax.configs import smoke\n\ndef get_config():\n    config =
     (START + "    config.train.batch_size = 'four'\n    return config\n", "get_config() raised TypeError"),
     ("x = 1\n", "defines no get_config()"),
     ("def get_config():\n    return [1]\n", "a config must be a dict or ConfigDict, got list"),
+    # issue 22: a get_config() that exits ended the command with its status and no word
+    (START + "    import sys\n    sys.exit(0)\n", "get_config() called sys.exit(0) instead of returning a config"),
+    (START + "    raise SystemExit('no')\n", "get_config() called sys.exit('no') instead of returning a config"),
+    ("import sys\nsys.exit(3)\n", "running the file called sys.exit(3) instead of returning a config"),
 ])
 def test_each_bad_config_file_is_one_line_naming_the_file(tmp_path, body, message):
     path = _write(tmp_path, "mine.py", body)
@@ -168,6 +179,19 @@ def test_cli_refuses_a_config_file_with_a_syntax_error(tmp_path):
                             capture_output=True, text=True, cwd=REPO, timeout=120)
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [f"raumvo train: error: {path}: line 1: syntax error: invalid syntax"]
+    assert not (tmp_path / "run").exists()
+
+
+def test_cli_reports_a_get_config_that_exits(tmp_path, capsys):
+    """``sys.exit(0)`` inside get_config(): exit 2 and one line, not exit 0 and silence (issue 22)."""
+    from raumvo_jax import cli
+
+    path = _write(tmp_path, "exits.py", START + "    import sys\n    sys.exit(0)\n")
+    code = cli.main(["train", "--config", os.fspath(path), "--data", os.fspath(tmp_path), "--workdir",
+                     os.fspath(tmp_path / "run")])
+    assert code == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"raumvo train: error: {path}: get_config() called sys.exit(0) instead of returning a config"]
     assert not (tmp_path / "run").exists()
 
 

@@ -147,7 +147,6 @@ def validate(config, source: str = "config") -> ConfigDict:
 def _check_together(out: dict, source: str) -> None:
     """The rules between keys: ``(key, limit key, relation)``, each one line naming both keys."""
     rules = (("model.max_depth", "model.min_depth", ">"),
-             ("train.batch_size", "train.samples_per_epoch", "<="),  # an epoch holds at least one batch
              ("f2f.min_matches", "data.max_matches", "<="))  # else no pair ever reaches F2F
     for key, other, relation in rules:
         value, limit = (out[k.split(".")[0]][k.split(".")[1]] for k in (key, other))

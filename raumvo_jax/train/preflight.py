@@ -1,4 +1,7 @@
-"""What a config needs of the machine, checked before a run writes anything: ``check_memory``.
+"""What a run of a config needs, checked before it writes anything: :func:`check_run`.
+
+Batches: ``train.batch_size`` at most ``train.samples_per_epoch`` (else an epoch has no batch).
+Memory: :func:`check_memory`.
 
 The bound is a lower one, counted from arrays a training step cannot do without, so that it
 never refuses a run that would fit (a refused run names the keys to change):
@@ -17,7 +20,7 @@ from __future__ import annotations
 from raumvo_jax._errors import UserError
 from raumvo_jax.data._cli import host_memory  # the one reading of the machine's memory (synth's check too)
 
-__all__ = ["step_bytes", "host_bytes", "device_memory", "check_memory"]
+__all__ = ["step_bytes", "host_bytes", "device_memory", "check_memory", "check_run"]
 
 _GIB = float(2 ** 30)
 
@@ -59,3 +62,13 @@ def check_memory(config, source: str = "config") -> None:
             raise UserError(f"{source}: data.image_size [{w}, {h}] with train.batch_size {batch} needs at least "
                             f"{need / _GIB:.1f} GiB for one training step, the {where} has {have / _GIB:.1f} GiB; "
                             f"lower data.image_size or train.batch_size")
+
+
+def check_run(config, source: str = "config") -> None:
+    """Everything :mod:`raumvo_jax.train` would find too late in ``config`` (whose file is ``source``),
+    as one :class:`UserError` line naming the keys and the file."""
+    batch, samples = config.train.batch_size, config.train.samples_per_epoch
+    if batch > samples:
+        raise UserError(f"{source}: train.batch_size: must be <= train.samples_per_epoch {samples} "
+                        f"(an epoch of whole batches), got {batch}")
+    check_memory(config, source)
