@@ -146,19 +146,15 @@ def _stop_signals():
             signal.signal(signum, old)
 
 
-def _is_notice(category) -> bool:
-    """The project's own warnings (notes about the input, e.g. ``EvaluationNotice``)."""
-    return issubclass(category, UserWarning) and category.__module__.startswith("raumvo_jax")
-
-
 @contextlib.contextmanager
 def _one_line_warnings(command: str):
-    """The project's warnings print as ``raumvo CMD: note: MESSAGE`` (one line, no source line);
-    other libraries' warnings keep Python's format."""
+    """Warnings print as one line, ``raumvo CMD: note: MESSAGE`` for the project's notices (e.g.
+    ``EvaluationNotice``) and ``raumvo CMD: warning: MESSAGE`` for the rest, without Python's
+    source line; ``RAUMVO_DEBUG=1`` keeps Python's format (file, line, source)."""
     shown = warnings.showwarning
 
     def show(message, category, filename, lineno, file=None, line=None):
-        if not _is_notice(category):
+        if os.environ.get("RAUMVO_DEBUG"):
             return shown(message, category, filename, lineno, file, line)
         text = " ".join(str(message).split())
         kind = "note" if "Notice" in category.__name__ else "warning"

@@ -182,3 +182,43 @@ def test_a_failure_midway_leaves_nothing_half_written(world, run_dir, tmp_path, 
     code, err = _run(capsys, "--checkpoint", run_dir, "--data", world, "--seqs", "00", "--out", out)
     assert code == 2 and "disk full" in err and len(calls) == 5
     assert sorted(os.listdir(out)) == ["00"] and os.listdir(out / "00") == ["old.npy"]
+
+
+# ----------------------------------------------------------------------------- issue 22
+
+def test_full_disk_is_one_line_naming_the_file_and_leaves_no_folder(run_dir, world, tmp_path):
+    """A 64x32 depth map (8.3 kB) past a 3000-byte file limit: EFBIG through the atomic writer
+    (``np.save`` said "N requested and M written", no path, and left ``--out``)."""
+    from _os_errors import CLI, run_with_file_size_limit
+
+    out = tmp_path / "out"
+    done = run_with_file_size_limit(3000, CLI, "depth", "--checkpoint", run_dir, "--data", world, "--seqs", "00",
+                                    "--out", out, "--no-progress")
+    # JAX's own compilation cache meets the limit too: its warning is one line of its own
+    err = [line for line in done.stderr.strip().splitlines() if not line.startswith("raumvo depth: warning: ")]
+    assert done.returncode == 2 and len(err) == 1, done.stderr
+    assert err[0].startswith(f"raumvo depth: error: cannot write {out / '00'}{os.sep}"), err[0]
+    assert err[0].endswith(".npy: File too large"), err[0]
+    assert not out.exists()
+
+
+def test_a_run_folder_of_another_network_is_one_line_and_nothing_after(run_dir, world, tmp_path):
+    """config.json edited to another network size: one line naming the checkpoint and the array,
+    no orbax traceback (there were four "Event loop is closed" ones at exit)."""
+    import subprocess
+    import sys
+
+    other = tmp_path / "other"
+    shutil.copytree(run_dir, other)
+    saved = json.loads((other / "config.json").read_text())
+    saved["model"]["width_divisor"] = 4
+    (other / "config.json").write_text(json.dumps(saved))
+    done = subprocess.run([sys.executable, "-m", "raumvo_jax.cli", "depth", "--checkpoint", str(other), "--data",
+                           str(world), "--seqs", "00", "--out", str(tmp_path / "out"), "--no-progress"],
+                          capture_output=True, text=True, timeout=300, env={**os.environ, "RAUMVO_DEBUG": ""})
+    step = other.absolute() / "checkpoints" / "raumvo" / "0"
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == [
+        f"raumvo depth: error: {step}: 'raumvo' checkpoint: batch_stats.depth.encoder.bn1.mean holds shape (8,), "
+        f"the run's config.json describes (16,): another network (config model.*) than the one saved"]
+    assert not (tmp_path / "out").exists()
