@@ -341,3 +341,31 @@ def test_every_command_on_an_unwritable_output_is_one_line(world, run_folder, po
     reason = "Not a directory" if where == "under_a_file" else "Permission denied"
     assert err[0].endswith(reason) or err[0].endswith("exists and is not a folder"), err[0]
     assert {p: _digests(p) for p in inputs} == inputs
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--workers", 0], "--workers must be >= 1, got 0"),
+    (["--frames", 2], "--frames must be >= 3 (a triplet), got 2"),
+    (["--size", "4x64"], "--size must be at least 8x8, got 4x64"),
+    (["--sequences", 0], "--sequences must be in 1..100, got 0"),
+    (["--noise", 0.7], "--noise must be in [0, 0.5), got 0.7"),
+])
+def test_synth_checks_every_option_before_creating_out(tmp_path, capsys, options, message):
+    """``synth --workers 0`` created --out before refusing (issue 22)."""
+    out = tmp_path / "w"
+    code, err = _run(capsys, "synth", "--out", out, "--sequences", 1, "--frames", 3, "--size", "16x16", "--quiet",
+                     *options)
+    _one_line(code, err, "synth", message)
+    assert not out.exists()
+
+
+def test_synth_refuses_an_image_size_the_memory_cannot_render(tmp_path, capsys):
+    from raumvo_jax.data._cli import host_memory
+
+    out = tmp_path / "w"
+    code, err = _run(capsys, "synth", "--out", out, "--sequences", 2, "--frames", 3, "--size", "100000x100000",
+                     "--quiet", "--workers", 2)
+    have = host_memory() / 2 ** 30
+    _one_line(code, err, "synth", f"--size 100000x100000: rendering needs at least 651.9 GiB (2 worker(s)), "
+                                  f"this machine has {have:.1f} GiB")
+    assert not out.exists()

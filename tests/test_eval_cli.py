@@ -5,6 +5,7 @@ import os
 import re
 import stat
 
+import numpy as np
 import pytest
 from eval_synthetic import drive, perturb
 
@@ -144,3 +145,39 @@ def test_outputs_get_the_umask(folders, mask, file_mode, dir_mode):
     for path in out.rglob("*"):
         assert stat.S_IMODE(path.stat().st_mode) == (dir_mode if path.is_dir() else file_mode), path
     assert {p.name for p in out.rglob("*")} >= {"metrics.json", "metrics.md", "trajectories", "09.txt", "09.tum"}
+
+
+def test_a_constant_trajectory_is_one_line_naming_its_file(folders, capsys):
+    """All positions equal: no scale for the 7-DoF alignment (it failed in align.umeyama naming no
+    file, issue 22); one line naming the prediction, nothing written."""
+    tmp_path, gt_dir, pred_dir, gts = folders
+    pred = np.broadcast_to(np.eye(4), gts["09"].shape).copy()
+    write_kitti_poses(pred_dir / "09.txt", pred)
+    assert _run(tmp_path, gt_dir, pred_dir, "--seqs", "09", "--no-plots") == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"raumvo evaluate: error: {pred_dir / '09.txt'}: cannot evaluate sequence 09 with --align 7dof "
+        f"(all source positions coincide; the scale is undefined)"]
+    assert not (tmp_path / "out").exists()
+
+
+def test_notices_inside_a_command_are_one_line_without_source(capsys, monkeypatch):
+    """A notice raised with warnings.warn deep inside a command (as the per-epoch evaluation of
+    ``raumvo train`` does): ``raumvo CMD: note: ...``, not ``file.py:305: EvaluationNotice: ...``
+    and its source line."""
+    import warnings
+
+    from raumvo_jax.eval import _cli
+    from raumvo_jax.eval.trajectory_io import EvaluationNotice
+
+    def run(args):
+        warnings.warn("the evaluated ground truth (6.6 m) has no segment of 100 m or more:\n t_err undefined",
+                      EvaluationNotice, stacklevel=1)
+        warnings.warn("a library's warning", UserWarning, stacklevel=1)
+        return 0
+
+    monkeypatch.setattr(_cli, "run", run)
+    monkeypatch.delenv("RAUMVO_DEBUG", raising=False)
+    assert main(["evaluate", "--gt", "g", "--pred", "p", "--out", "o"]) == 0
+    assert capsys.readouterr().err.splitlines() == [
+        "raumvo evaluate: note: the evaluated ground truth (6.6 m) has no segment of 100 m or more: t_err undefined",
+        "raumvo evaluate: warning: a library's warning"]
