@@ -7,6 +7,12 @@ OS errors are one line too, built from ``errno`` and the file name
 PATH is the command's output (``--out``, ``--workdir``), inside it or one of its
 parent folders, else ``PATH: REASON``.
 
+SIGTERM and SIGHUP end a command like Ctrl-C (``finally`` blocks run: locks released,
+temporary files removed) with one line, ``raumvo CMD: terminated (SIGTERM)``, exit 128 + the
+signal, followed by the command's ``resume_hint(args)`` where it has one (``raumvo train``: the
+step the same command resumes from). Warnings print as one line too: ``raumvo CMD: note: ...``
+for the project's notices, ``raumvo CMD: warning: ...`` for the rest (no source line).
+
 Each subcommand lives beside the code it drives, in a module that defines
 ``add_arguments(parser)`` and ``run(args) -> int``; it is imported only when
 that subcommand runs, so ``raumvo --help`` stays fast.

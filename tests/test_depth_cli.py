@@ -345,3 +345,26 @@ def test_a_run_folder_of_another_network_is_one_line_and_nothing_after(run_dir, 
         f"raumvo depth: error: {step}: 'raumvo' checkpoint: batch_stats.depth.encoder.bn1.mean holds shape (8,), "
         f"the run's config.json describes (16,): another network (config model.*) than the one saved"]
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("damage", ["state", "meta", "data"])
+def test_damaged_checkpoints_are_one_line(run_dir, world, tmp_path, capsys, damage):
+    """An item or the array data of a checkpoint deleted: one line naming the step's folder, the
+    kind and what is missing (a missing ``state`` gave 34 lines)."""
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    step = run.absolute() / "checkpoints" / "raumvo" / "0"
+    if damage == "data":
+        for data in (step / "state").glob("ocdbt.process_*/d/*"):
+            data.unlink()
+    else:
+        shutil.rmtree(step / damage)
+    code, err = _run(capsys, "--checkpoint", run, "--data", world, "--seqs", "00", "--out", tmp_path / "out")
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, err
+    expected = {"state": f"its 'state' item is missing (no folder {step / 'state'})",
+                "meta": f"its 'meta' item is missing (no folder {step / 'meta'})",
+                "data": "cannot be read (a file of state/ocdbt.process_*/d/ is missing or damaged)"}[damage]
+    assert lines[0].startswith(f"raumvo depth: error: {step}: damaged 'raumvo' checkpoint: "), lines[0]
+    assert lines[0].endswith(expected), lines[0]
+    assert not (tmp_path / "out").exists()
