@@ -16,6 +16,8 @@ import os
 import pytest
 from _os_errors import CLI, NO_PERMISSIONS, permissions_enforced, run_with_file_size_limit
 from eval_synthetic import drive, perturb
+from test_depth_cli import run_dir  # noqa: F401  (a run folder with an initial checkpoint)
+from test_train_loop import config  # noqa: F401  (its config)
 
 from raumvo_jax import cli
 from raumvo_jax.eval import write_kitti_poses
@@ -238,20 +240,9 @@ def test_full_disk_is_one_line_naming_a_path_in_the_output(world, tmp_path, comm
 # ----------------------------------------------------------------------------- every command (issue 22)
 
 @pytest.fixture(scope="module")
-def run_folder(tmp_path_factory):
-    """A run folder of the smoke config with an initial ``raumvo`` checkpoint (no training)."""
-    import jax
-
-    from raumvo_jax import configs
-    from raumvo_jax.train.checkpoint import save_checkpoint, write_run_config
-    from raumvo_jax.train.state import create_train_state
-
-    config = configs.load("smoke")
-    run = tmp_path_factory.mktemp("run")
-    write_run_config(run, config)
-    state = create_train_state(jax.random.key(0), config.model, config.optim, config.data.image_size)
-    save_checkpoint(run, "raumvo", state, {"epoch": 0})
-    return run
+def run_folder(run_dir):
+    """A run folder of the smoke config with an initial ``raumvo`` checkpoint (test_depth_cli's)."""
+    return run_dir
 
 
 @pytest.fixture(scope="module")

@@ -138,8 +138,8 @@ def _truncate_log(path: pathlib.Path, key: str, last: int) -> None:
 
     The records written after the checkpoint being resumed (they will be written again), a
     last line without its newline (a write cut by a kill), and the repeats two runs writing
-    into one folder at once left (before ``raumvo train`` locked its folder). Rewritten atomically, so a kill
-    here leaves the old file or the new one.
+    into one folder at once left (before ``raumvo train`` locked its folder). Rewritten
+    atomically, so a kill here leaves the old file or the new one.
     """
     if not path.is_file():
         return
@@ -373,7 +373,6 @@ def train(config, data_root, workdir, *, evaluate: Callable | None = None, data=
         raise TrainingError(f"config train.batch_size {config.train.batch_size} does not divide over "
                             f"{mesh.devices.size} devices")
     check_matched_pairs(caches, config)
-    # the loader checks the data against the config: before anything is written
     loader = TripletLoader(sequences, batch_size=distributed.process_batch_size(config.train.batch_size),
                            image_size=tuple(config.data.image_size),
                            samples_per_epoch=distributed.process_batch_size(config.train.samples_per_epoch),
