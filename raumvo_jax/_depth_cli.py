@@ -33,13 +33,15 @@ done, so a failed run leaves nothing half written.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import itertools
 import os
 import shutil
-import tempfile
 
 import numpy as np
 
+from raumvo_jax._atomic import atomic_write_bytes, atomic_write_json, atomic_write_text, in_final_folder, make_temp_dir
 from raumvo_jax._errors import UserError
 from raumvo_jax._paths import check_outputs, sequence_names
 from raumvo_jax.eval import depth as D
@@ -177,18 +179,27 @@ def _write_sequence(seq, model, folder: str, batch_size: int, progress: bool):
     for path, depth in zip(seq.paths, predictions):
         depth = D.resize_depth(depth, seq.image_size)  # Monodepth2: the disparity resized to the frame
         stem = os.path.join(folder, _stem(path))
-        np.save(stem + ".npy", depth.astype(np.float32))
-        if not cv2.imwrite(stem + "_disp.png", D.disparity_image(1.0 / depth)[..., ::-1]):
-            raise UserError(f"{stem}_disp.png: cannot write the disparity picture")
+        buffer = io.BytesIO()
+        np.save(buffer, depth.astype(np.float32))
+        atomic_write_bytes(stem + ".npy", buffer.getbuffer())
+        ok, png = cv2.imencode(".png", D.disparity_image(1.0 / depth)[..., ::-1])
+        if not ok:
+            raise UserError(f"{stem}_disp.png: cannot encode the disparity picture")
+        atomic_write_bytes(stem + "_disp.png", png.tobytes())
         yield depth
 
 
 def _unit_depths(members, model, args, done):
-    """The predictions of every sequence of one scored set, each written into its temporary folder."""
+    """The predictions of every sequence of one scored set, each written into its temporary folder
+    (an OS error names the file in the final folder, never the temporary one)."""
     for seq, _ in members:
-        tmp = tempfile.mkdtemp(prefix=f".{seq.name}.", suffix=".tmp", dir=args.out)
-        done.append((tmp, os.path.join(args.out, seq.name)))
-        yield from _write_sequence(seq, model, tmp, args.batch_size, not args.no_progress)
+        final = os.path.join(args.out, seq.name)
+        tmp = make_temp_dir(final)
+        done.append((tmp, final))
+        try:
+            yield from _write_sequence(seq, model, tmp, args.batch_size, not args.no_progress)
+        except OSError as exc:
+            raise in_final_folder(exc, tmp, final) from exc
 
 
 def run(args) -> int:
@@ -208,7 +219,7 @@ def run(args) -> int:
 
     model = load_model_for_command(args.checkpoint, args.which, depth_for="")
 
-    os.makedirs(args.out, exist_ok=True)
+    created = not os.path.lexists(args.out)
     done: list[tuple[str, str]] = []  # (temporary folder, final folder)
     metrics = {}
     try:
@@ -235,10 +246,11 @@ def run(args) -> int:
     finally:
         for tmp, _ in done:
             shutil.rmtree(tmp, ignore_errors=True)
+        if done and created:
+            with contextlib.suppress(OSError):
+                os.rmdir(args.out)  # a failed run leaves no folder it made (only if empty)
 
     if metrics:
-        from raumvo_jax._atomic import atomic_write_json, atomic_write_text
-
         report = {"checkpoint": os.path.abspath(args.checkpoint), "which": args.which, "crop": args.crop,
                   "min_depth": args.min_depth, "max_depth": args.max_depth, "sequences": metrics,
                   **({"lidar_depth": args.lidar_depth or "velodyne"} if args.raw is not None else {}),
