@@ -144,3 +144,26 @@ def test_outputs_get_the_umask(folders, mask, file_mode, dir_mode):
     for path in out.rglob("*"):
         assert stat.S_IMODE(path.stat().st_mode) == (dir_mode if path.is_dir() else file_mode), path
     assert {p.name for p in out.rglob("*")} >= {"metrics.json", "metrics.md", "trajectories", "09.txt", "09.tum"}
+
+
+def test_evaluate_imports_no_jax_and_forked_plots_match(folders):
+    """A fresh ``raumvo evaluate`` never imports JAX (nor Flax, optax); its plots, drawn by forked
+    workers where two CPUs are free, are byte for byte those of an in-process run (JAX loaded here,
+    so drawn one after the other)."""
+    import subprocess
+    import sys
+
+    tmp_path, gt_dir, pred_dir, _ = folders
+    code = (
+        "import sys; from raumvo_jax.cli import main; "
+        f"rc = main(['evaluate', '--gt', {str(gt_dir)!r}, '--pred', {str(pred_dir)!r}, '--out', {str(tmp_path / 'fresh')!r}]); "
+        "heavy = sorted(m for m in ('jax', 'jaxlib', 'flax', 'optax', 'optimistix') if m in sys.modules); "
+        "print('HEAVY', heavy); sys.exit(rc)"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "HEAVY []" in proc.stdout
+    assert _run(tmp_path, gt_dir, pred_dir, out="here") == 0
+    for rel in ["metrics.json", "metrics.md", "trajectories/04.txt", "trajectories/09.tum",
+                *(f"plots/{n}_{kind}.png" for n in ("04", "09") for kind in ("trajectory", "segment_errors", "rotation_errors"))]:
+        assert (tmp_path / "fresh" / rel).read_bytes() == (tmp_path / "here" / rel).read_bytes(), rel

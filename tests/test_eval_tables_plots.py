@@ -87,3 +87,42 @@ def test_comparison_rows_print_our_values_and_mark_published_ones():
     back = list(csv.reader(io.StringIO(comparison_csv(["09", "total_avg"], rows))))
     assert back == [["method", "source", "metric", "09", "total_avg"], ["ours", "ours", "t_err", "1.23456", "2"],
                     ["ours", "ours", "ate", "", "3.5"]]
+
+
+def _savefig_pixels(fig, tmp_path):
+    from PIL import Image
+
+    fig.savefig(tmp_path / "ref.png", dpi=110, bbox_inches="tight")
+    return np.asarray(Image.open(tmp_path / "ref.png"))
+
+
+@pytest.mark.parametrize("title_y", [None, 1.6])
+def test_one_draw_crop_is_savefig_tight(tmp_path, title_y):
+    """The PNG from one draw, cropped to the tight box + 0.1 in, has savefig(bbox_inches="tight")'s
+    size and picture (edges may move by under a pixel: antialiasing differs on ~6 % of pixels, by
+    more than half the range on under 1 %); a
+    title placed past the canvas (Agg would clip it) falls back to savefig itself, same bytes."""
+    from PIL import Image
+
+    from raumvo_jax.eval import plots
+
+    def figure():
+        fig = plots._figure((6.5, 6.5))  # the trajectory plot's size: its labels lie inside the canvas
+        ax = fig.subplots()
+        ax.plot(np.arange(50.0), np.sin(np.arange(50.0) / 5), label="sine")
+        plots._label(ax, "frame", "value (deg)")
+        ax.set_title("a title", y=title_y)
+        return fig
+
+    ours = np.asarray(Image.open(plots._save(figure(), tmp_path / "ours.png")))
+    ref = _savefig_pixels(figure(), tmp_path)
+    assert ours.shape == ref.shape
+    gap = np.abs(ours.astype(int) - ref.astype(int)).max(axis=-1)
+    differ = (gap > 0).mean()
+    if title_y is None:
+        assert plots._tight_pixels(figure()) is not None
+        assert differ < 0.10 and (gap > 128).mean() < 0.01
+        ink = lambda im: (im[..., :3].min(axis=-1) < 128).mean()  # noqa: E731
+        assert ink(ours) == pytest.approx(ink(ref), rel=0.05)
+    else:
+        assert plots._tight_pixels(figure()) is None and differ == 0

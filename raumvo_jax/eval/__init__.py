@@ -19,48 +19,78 @@ definitions and the subtleties found while reproducing the field's published
 numbers are in :mod:`raumvo_jax.eval.kitti_metrics`.
 """
 
-from raumvo_jax.eval.align import ALIGNMENTS, Similarity, align_trajectory, express_in_first, umeyama
-from raumvo_jax.eval.depth import (
-    CROPS,
-    DEPTH_ERRORS,
-    SCALINGS,
-    crop_mask,
-    depth_errors,
-    depth_strip,
-    disparity_image,
-    evaluate_depth_sequence,
-    format_depth_table,
-    predict_depths,
-    resize_depth,
-    sequence_depth_errors,
-)
-from raumvo_jax.eval.kitti_metrics import (
-    SEGMENT_LENGTHS,
-    SEGMENT_STEP,
-    SequenceEvaluation,
-    average_metrics,
-    evaluate,
-    evaluate_sequence,
-    evaluate_sequence_detailed,
-    path_distances,
-)
-from raumvo_jax.eval.plots import plot_rotation_errors, plot_segment_errors, plot_trajectories
-from raumvo_jax.eval.tables import comparison_csv, comparison_markdown, format_table, rows_from_evaluation, write_tables
-from raumvo_jax.eval.trajectory_io import (
-    EvaluationNotice,
-    KittiTrajectory,
-    PoseWarning,
-    TumTrajectory,
-    check_rotations,
-    motions_from_trajectory,
-    read_kitti_poses,
-    read_kitti_times,
-    read_kitti_trajectory,
-    read_tum_poses,
-    trajectory_from_motions,
-    write_kitti_poses,
-    write_tum_poses,
-)
+import importlib
+
+_HOMES = {  # name -> the submodule that defines it
+    "ALIGNMENTS": "align",
+    "Similarity": "align",
+    "align_trajectory": "align",
+    "express_in_first": "align",
+    "umeyama": "align",
+    "CROPS": "depth",
+    "DEPTH_ERRORS": "depth",
+    "SCALINGS": "depth",
+    "crop_mask": "depth",
+    "depth_errors": "depth",
+    "depth_strip": "depth",
+    "disparity_image": "depth",
+    "evaluate_depth_sequence": "depth",
+    "format_depth_table": "depth",
+    "predict_depths": "depth",
+    "resize_depth": "depth",
+    "sequence_depth_errors": "depth",
+    "SEGMENT_LENGTHS": "kitti_metrics",
+    "SEGMENT_STEP": "kitti_metrics",
+    "SequenceEvaluation": "kitti_metrics",
+    "average_metrics": "kitti_metrics",
+    "evaluate": "kitti_metrics",
+    "evaluate_sequence": "kitti_metrics",
+    "evaluate_sequence_detailed": "kitti_metrics",
+    "path_distances": "kitti_metrics",
+    "plot_rotation_errors": "plots",
+    "plot_segment_errors": "plots",
+    "plot_trajectories": "plots",
+    "comparison_csv": "tables",
+    "comparison_markdown": "tables",
+    "format_table": "tables",
+    "rows_from_evaluation": "tables",
+    "write_tables": "tables",
+    "EvaluationNotice": "trajectory_io",
+    "KittiTrajectory": "trajectory_io",
+    "PoseWarning": "trajectory_io",
+    "TumTrajectory": "trajectory_io",
+    "check_rotations": "trajectory_io",
+    "motions_from_trajectory": "trajectory_io",
+    "read_kitti_poses": "trajectory_io",
+    "read_kitti_times": "trajectory_io",
+    "read_kitti_trajectory": "trajectory_io",
+    "read_tum_poses": "trajectory_io",
+    "trajectory_from_motions": "trajectory_io",
+    "write_kitti_poses": "trajectory_io",
+    "write_tum_poses": "trajectory_io",
+}
+
+
+def __getattr__(name: str):
+    """Import a name's submodule on first use (PEP 562), so ``raumvo evaluate`` loads only what it runs."""
+    home = _HOMES.get(name)
+    if home is None:
+        if name.startswith("_"):
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+        try:
+            return importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    value = getattr(importlib.import_module(f"{__name__}.{home}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
 
 __all__ = [
     "ALIGNMENTS",

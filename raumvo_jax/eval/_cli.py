@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import multiprocessing
 import os
 import re
 import shutil
@@ -128,21 +129,41 @@ def _write_outputs(staging: str, metrics: dict, details: dict, loaded: dict, plo
         write_tum_poses(os.path.join(staging, "trajectories", f"{name}.tum"), ev.T_w_pred, stamps)
     if not plots:
         return
-    from raumvo_jax.eval import plots as P  # matplotlib only when plotting
-
     folder = os.path.join(staging, "plots")
     os.makedirs(folder)
-    align = metrics["align"]
-    for name, ev in details.items():
-        m = metrics["sequences"][name]
-        label = f"estimate ({align})"
-        t_err = "-" if m["t_err"] is None else f"{m['t_err']:.2f} %"
-        P.plot_trajectories(ev.T_w_gt, {label: ev.T_w_pred}, os.path.join(folder, f"{name}_trajectory.png"),
-                            title=f"sequence {name}: t_err {t_err}, ATE {m['ate']:.2f} m")
-        P.plot_segment_errors({label: m["per_length"]}, os.path.join(folder, f"{name}_segment_errors.png"),
-                              title=f"sequence {name}: error per segment length")
-        P.plot_rotation_errors({label: ev}, os.path.join(folder, f"{name}_rotation_errors.png"),
-                               title=f"sequence {name}: per-frame rotation error")
+    jobs = [(name, ev, metrics["sequences"][name], metrics["align"], folder) for name, ev in details.items()]
+    workers = min(len(jobs), _cpus())
+    # fork only a single-threaded process: never one that loaded JAX (a notebook, the tests)
+    if workers < 2 or "jax" in sys.modules or "fork" not in multiprocessing.get_all_start_methods():
+        for job in jobs:
+            _plot_sequence(job)
+        return
+    # The figures of one sequence are independent of the others': drawn by forked workers, one
+    # per CPU this process may run on (matplotlib is loaded once, before the fork).
+    from raumvo_jax.eval import plots  # noqa: F401
+
+    with multiprocessing.get_context("fork").Pool(workers) as pool:
+        pool.map(_plot_sequence, jobs, chunksize=1)
+
+
+def _cpus() -> int:
+    """The CPUs this process may run on (``taskset`` respected)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _plot_sequence(job) -> None:
+    """The three PNGs of one sequence: trajectory, error per segment length, per-frame rotation error."""
+    from raumvo_jax.eval import plots as P  # matplotlib only when plotting
+
+    name, ev, m, align, folder = job
+    label = f"estimate ({align})"
+    t_err = "-" if m["t_err"] is None else f"{m['t_err']:.2f} %"
+    P.plot_trajectories(ev.T_w_gt, {label: ev.T_w_pred}, os.path.join(folder, f"{name}_trajectory.png"),
+                        title=f"sequence {name}: t_err {t_err}, ATE {m['ate']:.2f} m")
+    P.plot_segment_errors({label: m["per_length"]}, os.path.join(folder, f"{name}_segment_errors.png"),
+                          title=f"sequence {name}: error per segment length")
+    P.plot_rotation_errors({label: ev}, os.path.join(folder, f"{name}_rotation_errors.png"),
+                           title=f"sequence {name}: per-frame rotation error")
 
 
 def _move_into(staging: str, out_dir: str) -> None:

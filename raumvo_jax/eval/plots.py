@@ -15,7 +15,9 @@ Public API (stable)
 
 Every function writes the PNG atomically and returns its path. Figures are
 drawn on matplotlib's Agg canvas directly (no pyplot), so importing this
-module never changes a notebook's backend and leaks no open figures.
+module never changes a notebook's backend and leaks no open figures. Each
+figure is drawn once: the PNG is that picture cropped to its artists' tight
+box plus 0.1 in (what ``savefig(bbox_inches="tight")`` gives, which draws twice).
 """
 
 from __future__ import annotations
@@ -23,9 +25,12 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 
+import matplotlib
+import matplotlib.colors
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from PIL import Image, PngImagePlugin
 
 from raumvo_jax._atomic import atomic_path
 from raumvo_jax.eval.kitti_metrics import SEGMENT_LENGTHS
@@ -33,8 +38,12 @@ from raumvo_jax.eval.kitti_metrics import SEGMENT_LENGTHS
 __all__ = ["plot_trajectories", "plot_segment_errors", "plot_rotation_errors"]
 
 
+_DPI = 110
+_PAD_INCHES = 0.1  # matplotlib's savefig.pad_inches
+
+
 def _figure(size) -> Figure:
-    fig = Figure(figsize=size)
+    fig = Figure(figsize=size, dpi=_DPI)
     FigureCanvasAgg(fig)
     return fig
 
@@ -47,10 +56,41 @@ def _label(ax, xlabel: str, ylabel: str, legend: str = "best") -> None:
     ax.legend(loc=legend)
 
 
+def _tight_pixels(fig) -> np.ndarray | None:
+    """Draw ``fig`` once; its RGBA pixels (H, W, 4) in the artists' tight box plus the pad.
+
+    The pad may reach past the canvas: that margin is the figure's face colour, as
+    ``savefig`` gives. None if an artist itself reaches past the canvas (Agg clipped it).
+    """
+    canvas = fig.canvas
+    canvas.draw()
+    box = fig.get_tightbbox(canvas.get_renderer())  # inches, origin bottom left
+    rgba = np.asarray(canvas.buffer_rgba())
+    height, width = rgba.shape[:2]
+    inside = (-0.5, -0.5, width + 0.5, height + 0.5)
+    if box.x0 * _DPI < inside[0] or box.y0 * _DPI < inside[1] or box.x1 * _DPI > inside[2] or box.y1 * _DPI > inside[3]:
+        return None
+    x0, y0 = (int(np.floor((v - _PAD_INCHES) * _DPI)) for v in (box.x0, box.y0))
+    x1 = x0 + int((box.width + 2 * _PAD_INCHES) * _DPI)  # savefig's size: the padded box, truncated
+    y1 = y0 + int((box.height + 2 * _PAD_INCHES) * _DPI)
+    face = np.round(np.asarray(matplotlib.colors.to_rgba(fig.get_facecolor())) * 255).astype(np.uint8)
+    out = np.empty((y1 - y0, x1 - x0, 4), np.uint8)
+    out[:] = face
+    cx0, cx1, cy0, cy1 = max(x0, 0), min(x1, width), max(y0, 0), min(y1, height)
+    out[y1 - cy1:y1 - cy0, cx0 - x0:cx1 - x0] = rgba[height - cy1:height - cy0, cx0:cx1]
+    return out
+
+
 def _save(fig, path) -> str:
     path = os.fspath(path)
+    pixels = _tight_pixels(fig)
     with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+        if pixels is None:
+            fig.savefig(tmp, dpi=_DPI, bbox_inches="tight", pad_inches=_PAD_INCHES)
+        else:
+            info = PngImagePlugin.PngInfo()
+            info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")
+            Image.fromarray(pixels).save(tmp, format="png", pnginfo=info)
     return path
 
 

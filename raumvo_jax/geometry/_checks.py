@@ -3,15 +3,22 @@
 Shapes are static under ``jit``, so every check here runs at trace time and
 raises before any computation. Value checks (finiteness) only run on concrete
 arrays: inside a traced function values are unknown and are left alone.
+
+JAX is not imported here: until some module has imported it no argument can be
+a JAX array or tracer, so numpy callers (``raumvo evaluate``) never load it.
 """
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 
-import jax
-import jax.numpy as jnp
 import numpy as np
+
+
+def _jax():
+    """The ``jax`` module if anything imported it, else None (then no JAX array exists)."""
+    return sys.modules.get("jax")
 
 
 def namespace(*arrays):
@@ -20,16 +27,18 @@ def namespace(*arrays):
     Lets one implementation serve float64 numpy evaluation code and jitted,
     differentiated JAX code.
     """
-    for a in arrays:
-        if isinstance(a, jax.Array):
-            return jnp
+    jax = _jax()
+    if jax is not None:
+        for a in arrays:
+            if isinstance(a, jax.Array):
+                return jax.numpy
     return np
 
 
 def asarray(x, xp):
     if xp is np:
         return np.asarray(x, dtype=np.result_type(x, np.float32)) if not isinstance(x, np.ndarray) else x
-    return jnp.asarray(x)
+    return xp.asarray(x)
 
 
 def _fmt(shape: Sequence) -> str:
@@ -66,7 +75,8 @@ def check_same_batch(func: str, names: Sequence[str], shapes: Sequence[Sequence[
 
 
 def is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+    jax = _jax()
+    return jax is None or not isinstance(x, jax.core.Tracer)
 
 
 def check_finite(func: str, name: str, x) -> None:
