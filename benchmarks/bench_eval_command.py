@@ -149,6 +149,8 @@ def _rounds(runner: Runner, rounds: int, pin: bool) -> dict:
         ref_w.append(w)
         ref_c.append(c)
         worst = max(worst, compare(metrics, ref))
+        print(f"round ({'taskset -c 0' if pin else 'default'}): ours {ours_w[-1]:.2f} s wall {ours_c[-1]:.2f} s CPU, "
+              f"DF-VO {ref_w[-1]:.2f} s wall {ref_c[-1]:.2f} s CPU", file=sys.stderr, flush=True)
     med = statistics.median
     return {"ours_wall_s": med(ours_w), "ref_wall_s": med(ref_w), "ours_cpu_s": med(ours_c), "ref_cpu_s": med(ref_c),
             "wall_ratio": med(ref_w) / med(ours_w), "cpu_ratio": med(ref_c) / med(ours_c),
