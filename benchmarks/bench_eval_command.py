@@ -15,9 +15,9 @@ pinned to one core (``taskset -c 0``); one untimed warm-up run of each first (fo
 GT: ``../shared/data/kitti_odometry/poses`` (``RAUMVO_SHARED_DATA`` overrides ``../shared/data``).
 Predictions: ``--pred`` (e.g. published trajectories; its NN.txt files), else a perturbed copy of
 00-10 (``bench_eval.perturbed_copy``, 0.1 deg / 2 cm noise per motion, scale 0.9). In the same run
-the numbers are compared: every sequence's t_err, r_err, ATE, RPE (m, deg) and length that DF-VO
-prints (Python's shortest round-trip digits) against ``metrics.json``; the largest relative
-difference must be <= --tol (1e-9). Prints a table and one JSON line (wall and children's CPU
+the numbers are compared: every sequence's t_err, r_err, ATE, RPE (m, deg) that DF-VO prints
+(Python's shortest round-trip digits) against ``metrics.json``; the largest relative difference
+must be <= --tol (1e-9). The lengths' difference is printed beside them. Prints a table and one JSON line (wall and children's CPU
 seconds, medians, ratios, the 1-minute load average before and after).
 """
 
@@ -49,6 +49,16 @@ _REF_LINES = {
     "RPE (m):": ("rpe_trans", 1.0),
     "RPE (deg):": ("rpe_rot", 1.0),
 }
+
+
+# the numbers held to --tol; DF-VO's length is that of the ground truth re-expressed in its first frame
+# through a general 4x4 inverse (KITTI's 7-digit rotations are rigid to ~1e-7), so it moves by ~1e-7
+METRIC_KEYS = ("t_err", "r_err", "ate", "rpe_trans", "rpe_rot")
+
+
+def length_difference(ours: dict, ref: dict) -> float:
+    """Largest relative difference of the sequence lengths (m), reported beside the metrics."""
+    return max(abs(ours["sequences"][s]["length_m"] - v["length_m"]) / v["length_m"] for s, v in ref.items())
 
 
 def _raumvo_command() -> list:
@@ -90,6 +100,8 @@ def compare(ours: dict, ref: dict) -> tuple[float, float, str]:
     worst_rel, worst_abs, where = 0.0, 0.0, ""
     for seq, values in ref.items():
         for key, r in values.items():
+            if key not in METRIC_KEYS:
+                continue
             o = ours["sequences"][seq][key]
             diff = abs(o - r)
             rel = diff / abs(r) if r != 0 else diff
@@ -140,7 +152,7 @@ class Runner:
 
 
 def _rounds(runner: Runner, rounds: int, pin: bool) -> dict:
-    ours_w, ours_c, ref_w, ref_c, worst = [], [], [], [], (0.0, 0.0, "")
+    ours_w, ours_c, ref_w, ref_c, worst, length = [], [], [], [], (0.0, 0.0, ""), 0.0
     for _ in range(rounds):  # A B A B
         w, c, metrics = runner.ours(pin)
         ours_w.append(w)
@@ -149,13 +161,14 @@ def _rounds(runner: Runner, rounds: int, pin: bool) -> dict:
         ref_w.append(w)
         ref_c.append(c)
         worst = max(worst, compare(metrics, ref))
+        length = max(length, length_difference(metrics, ref))
         print(f"round ({'taskset -c 0' if pin else 'default'}): ours {ours_w[-1]:.2f} s wall {ours_c[-1]:.2f} s CPU, "
               f"DF-VO {ref_w[-1]:.2f} s wall {ref_c[-1]:.2f} s CPU", file=sys.stderr, flush=True)
     med = statistics.median
     return {"ours_wall_s": med(ours_w), "ref_wall_s": med(ref_w), "ours_cpu_s": med(ours_c), "ref_cpu_s": med(ref_c),
             "wall_ratio": med(ref_w) / med(ours_w), "cpu_ratio": med(ref_c) / med(ours_c),
             "ours_wall_all": ours_w, "ref_wall_all": ref_w, "max_rel_diff": worst[0], "max_abs_diff": worst[1],
-            "worst": worst[2]}
+            "worst": worst[2], "length_max_rel_diff": length}
 
 
 def main() -> int:
@@ -210,8 +223,9 @@ def _run(args, gt: pathlib.Path, work: pathlib.Path) -> int:
               f"{r['ours_cpu_s']:>12.2f}{r['ref_cpu_s']:>13.2f}{r['cpu_ratio']:>7.1f}")
     worst = max(results.values(), key=lambda r: r["max_rel_diff"])
     ok = worst["max_rel_diff"] <= args.tol
-    print(f"numbers: largest relative difference {worst['max_rel_diff']:.1e} (absolute {worst['max_abs_diff']:.1e}; "
-          f"{worst['worst']}): {'OK' if ok else 'ABOVE'} --tol {args.tol:g}")
+    print(f"numbers (t_err, r_err, ATE, RPE m, deg): largest relative difference {worst['max_rel_diff']:.1e} "
+          f"(absolute {worst['max_abs_diff']:.1e}; {worst['worst']}): {'OK' if ok else 'ABOVE'} --tol {args.tol:g}; "
+          f"sequence lengths: {worst['length_max_rel_diff']:.1e}")
     print(json.dumps({"benchmark": "eval_command_vs_dfvo", "pred": what, "frames": frames, "rounds": args.rounds,
                       "results": results, "tol": args.tol, "numbers_ok": ok,
                       "load_avg_1min": [load_before, load_after], "cpus": os.cpu_count()}))
