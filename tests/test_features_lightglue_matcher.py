@@ -7,6 +7,7 @@ Tests that need the real weights skip with the fetch command when they are not c
 
 import json
 import pathlib
+import sys
 
 import cv2
 import numpy as np
@@ -15,7 +16,12 @@ import pytest
 from raumvo_jax import cli
 from raumvo_jax.features import MATCHER_NAMES, build_match_cache, get_matcher, load_match_cache, match_pair
 from raumvo_jax.features import weights
-from raumvo_jax.features.quality import KITTI06_PAIRS, load_kitti06_pair, match_quality
+from raumvo_jax.features.quality import match_quality
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+# the six real pairs of ../shared/data are the experiment's that measures them (kitti06_match_quality.py)
+from kitti06_match_quality import PAIRS as KITTI06_PAIRS  # noqa: E402
+from kitti06_match_quality import load_pair as load_kitti06_pair  # noqa: E402
 
 FIXTURES = pathlib.Path(__file__).parent / "fixtures"
 FETCH = "raumvo weights fetch disk+lightglue"
@@ -102,6 +108,7 @@ def colour_frames(shared_data):
     return ColourFrames(a)
 
 
+@pytest.mark.slow
 def test_cache_records_the_settings_and_refuses_others(small, colour_frames, tmp_path):
     size = (96, 64)
     path = build_match_cache(tmp_path, "00", small, image_size=size, out_dir=tmp_path / "m", progress=False,
@@ -149,6 +156,7 @@ def test_blank_image_gives_no_matches(small):
     assert match_pair(blank, blank, small).num_matches == 0
 
 
+@pytest.mark.slow
 def test_matches_are_the_references_on_kitti06(shared_data):
     """End to end against the PyTorch pipeline: frames 12 and 13 at 640x192, 512 keypoints; the
     fixture holds the reference's DISK keypoints and LightGlue matches (how it was made:
@@ -190,6 +198,7 @@ def quality(request):
     return request.param, out
 
 
+@pytest.mark.slow
 def test_quality_confident_matches_fit_the_true_geometry(quality):
     _, by_pair = quality
     for label, q in by_pair.items():
@@ -197,6 +206,7 @@ def test_quality_confident_matches_fit_the_true_geometry(quality):
         assert q["inlier_fraction"] >= (0.90 if label.startswith("13-17") else 0.95), (label, q)
 
 
+@pytest.mark.slow
 def test_quality_plain_f2f_rotation_within_005_deg(quality, request):
     size, by_pair = quality
     if size == SMALL:
@@ -210,6 +220,7 @@ def test_quality_plain_f2f_rotation_within_005_deg(quality, request):
         assert q["f2f_rotation_error_deg"] <= 0.05, (label, q)
 
 
+@pytest.mark.slow
 def test_subpixel_keypoints_lower_the_rotation_error_on_kitti06(shared_data):
     """The refinement is what brings F2F's rotation down: on pair 13-14 at 640x192 (the worst pair
     with integer keypoints) the sub-pixel keypoints' plain F2F is closer to the truth."""
@@ -238,6 +249,7 @@ class _WrongNetwork:
         return vectors
 
 
+@pytest.mark.slow
 def test_match_cli_and_odometry_with_disk_lightglue(tmp_path, capsys):
     from raumvo_jax import odometry
     from raumvo_jax.data import open_kitti_sequence, synthesize
@@ -261,6 +273,7 @@ def test_match_cli_and_odometry_with_disk_lightglue(tmp_path, capsys):
         assert np.all(err < 0.2), (source, err)  # the network's is about 2 degrees
 
 
+@pytest.mark.slow
 def test_f2f_learned_matches_experiment_scores_rotations(tmp_path):
     """experiments/f2f_learned_matches.py on a 5-frame world (SIFT, the cheap matcher): the JSON row,
     and its scoring gives 0 for the true rotations and the identity's error for none."""

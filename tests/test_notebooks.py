@@ -41,6 +41,7 @@ def test_notebook_is_stored_without_outputs(name):
             assert cell.get("outputs", []) == [] and cell.get("execution_count") is None, f"{name}: clear the outputs"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", RUNS)
 def test_notebook_runs(name, monkeypatch, tmp_path, request):
     if name in NEEDS_SHARED_DATA:

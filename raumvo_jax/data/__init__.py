@@ -5,6 +5,7 @@
 - KITTI raw: :func:`open_kitti_raw_drive`, :func:`open_kitti_raw_split` -> :class:`RawDrive`
   (a ``Sequence`` with its calibration and Velodyne scans); :func:`lidar_depth`: a scan's depth
   ground truth as Monodepth2's ``generate_depth_map``.
+- Two frames with their true motion and intrinsics: :func:`read_frame_pair`.
 - Training batches: :class:`TripletLoader` (see ``docs/INTERFACES.md``, "Training batches").
 - Synthetic world: :func:`synthesize` (the ``raumvo synth`` command), :func:`make_trajectory`,
   :func:`make_city`, :class:`Renderer`, :func:`kitti_like_intrinsics`.
@@ -12,6 +13,7 @@
 
 from raumvo_jax.data.augment import ColorJitter, apply_color_jitter, flip_triplet, sample_color_jitter
 from raumvo_jax.data.folder import open_image_folder, read_intrinsics
+from raumvo_jax.data.frame_pair import read_frame_pair
 from raumvo_jax.data.kitti import list_kitti_sequences, open_kitti_sequence, read_pose_file
 from raumvo_jax.data.kitti_raw import (
     RawCalib,
@@ -48,6 +50,7 @@ __all__ = [
     "open_image_folder",
     "read_intrinsics",
     "read_pose_file",
+    "read_frame_pair",
     "list_kitti_sequences",
     "RawCalib",
     "RawDrive",
