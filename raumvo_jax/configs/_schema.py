@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
-__all__ = ["Field", "SCHEMA", "SECTIONS"]
+__all__ = ["Field", "SCHEMA", "SECTIONS", "MAX_IMAGE_SIDE"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +56,25 @@ def _all_positive(v):
     return None if all(x > 0 for x in v) else "entries must be > 0"
 
 
+MAX_IMAGE_SIDE = 8192
+"""The largest ``data.image_size`` side accepted (pixels): above KITTI (1242x375) and Cityscapes
+(2048x1024) at full resolution; what fits the machine is checked by ``raumvo train`` itself
+(:func:`raumvo_jax.train.preflight.check_memory`)."""
+
+
+def _network_size(v):
+    """(W, H) of the networks' input: both multiples of 32 (the encoder halves the size five times
+    and the decoder's skip connections must line up), each at most :data:`MAX_IMAGE_SIDE`."""
+    if not all(x > 0 for x in v):
+        return "entries must be > 0"
+    if any(x % 32 for x in v):
+        up = [-(-x // 32) * 32 for x in v]
+        return f"entries must be multiples of 32 (the networks halve the size five times), e.g. {up}, got {v!r}"
+    if max(v) > MAX_IMAGE_SIDE:
+        return f"entries must be at most {MAX_IMAGE_SIDE}, got {v!r}"
+    return None
+
+
 def _robust(v):
     from raumvo_jax.f2f import check_robust
 
@@ -80,14 +99,21 @@ def _factor(v):
     return None if 0.0 < v <= 1.0 else "must be in (0, 1]"
 
 
+def _sequences(non_empty: bool):
+    """Sequence names as every command's ``--seqs`` takes them (``raumvo_jax._paths``)."""
+    from raumvo_jax._paths import sequence_name_problem
+
+    return lambda v: (_non_empty(v) if non_empty else None) or next(filter(None, map(sequence_name_problem, v)), None)
+
+
 _INT, _FLOAT, _BOOL, _STR = int, float, bool, str
 
 SCHEMA: dict[str, Field] = {
     "name": Field(_STR),
     "seed": Field(_INT, check=_at_least(0)),
-    "data.image_size": Field(_INT, list_of=True, length=2, check=_all_positive),
-    "data.train_sequences": Field(_STR, optional=True, list_of=True, check=_non_empty),
-    "data.test_sequences": Field(_STR, optional=True, list_of=True),
+    "data.image_size": Field(_INT, list_of=True, length=2, check=_network_size),
+    "data.train_sequences": Field(_STR, optional=True, list_of=True, check=_sequences(True)),
+    "data.test_sequences": Field(_STR, optional=True, list_of=True, check=_sequences(False)),
     "data.matches": Field(_STR, optional=True),
     "data.matcher": Field(_STR, optional=True, check=_matcher_name),
     "data.match_threshold": Field(_FLOAT, check=_unit),
@@ -95,6 +121,7 @@ SCHEMA: dict[str, Field] = {
     "data.augment": Field(_BOOL),
     "data.flip": Field(_BOOL),
     "data.stride": Field(_INT, check=_at_least(1)),
+    "data.min_matched_fraction": Field(_FLOAT, check=_unit),
     "model.min_depth": Field(_FLOAT, check=_positive),
     "model.max_depth": Field(_FLOAT, check=_positive),
     "model.dtype": Field(_STR, check=_choice("float32", "bfloat16")),
@@ -129,7 +156,7 @@ SCHEMA: dict[str, Field] = {
     "train.log_every": Field(_INT, check=_at_least(1)),
     "train.num_workers": Field(_INT, check=_at_least(0)),
     "train.max_skipped_fraction": Field(_FLOAT, check=_below_one),
-    "eval.sequences": Field(_STR, optional=True, list_of=True, check=_non_empty),
+    "eval.sequences": Field(_STR, optional=True, list_of=True, check=_sequences(True)),
     "eval.stride": Field(_INT, check=_at_least(1)),
     "eval.max_frames": Field(_INT, optional=True, check=_at_least(2)),
     "eval.every": Field(_INT, check=_at_least(1)),

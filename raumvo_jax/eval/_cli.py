@@ -24,14 +24,16 @@ from __future__ import annotations
 
 import argparse
 import errno
+import multiprocessing
 import os
 import re
 import shutil
 import sys
 import warnings
 
-from raumvo_jax._atomic import atomic_write_json, check_finite_json, make_temp_dir
+from raumvo_jax._atomic import atomic_write_json, check_finite_json, in_final_folder, make_temp_dir
 from raumvo_jax._errors import UserError
+from raumvo_jax._paths import check_outputs, sequence_names
 from raumvo_jax.eval.align import ALIGNMENTS
 from raumvo_jax.eval.kitti_metrics import TRAIN_SEQUENCES, average_metrics, evaluate_sequence_detailed
 from raumvo_jax.eval.tables import format_table, write_tables
@@ -56,12 +58,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
 
 
-def _sequence_name(text: str) -> str:
-    if not re.fullmatch(r"\d{1,2}", text):
-        raise UserError(f"--seqs: {text!r} is not a sequence number like 09")
-    return f"{int(text):02d}"
-
-
 def _note(message: str) -> None:
     print(f"raumvo evaluate: {message}", file=sys.stderr)
 
@@ -75,8 +71,9 @@ def _load(args) -> dict:
         raise UserError(f"--times {args.times}: not a folder")
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         raise UserError(f"--out {args.out}: exists and is not a folder")
+    check_outputs({"--out": args.out}, {"--gt": args.gt, "--pred": args.pred, "--times": args.times})
     if args.seqs:
-        names = sorted({_sequence_name(s) for s in args.seqs})
+        names = sorted(set(sequence_names(args.seqs)))
     else:
         names = sorted(m.group(1) for f in os.listdir(args.pred) if (m := _SEQUENCE_FILE.match(f)))
         if not names:
@@ -117,6 +114,17 @@ def _load(args) -> dict:
     return loaded
 
 
+def _evaluate_one(args, name: str, gt, frames, pred):
+    """:func:`evaluate_sequence_detailed` of one sequence; a trajectory it cannot evaluate (all
+    positions equal: no scale to align) is one line naming the prediction's file."""
+    try:
+        return evaluate_sequence_detailed(gt, pred, args.align, frames=frames)
+    except ValueError as exc:
+        path = os.path.join(args.pred, f"{name}.txt")
+        reason = str(exc).split(": ", 1)[-1] if str(exc).startswith("align") else str(exc)
+        raise UserError(f"{path}: cannot evaluate sequence {name} with --align {args.align} ({reason})") from None
+
+
 def _write_outputs(staging: str, metrics: dict, details: dict, loaded: dict, plots: bool) -> None:
     atomic_write_json(os.path.join(staging, "metrics.json"), metrics, sort_keys=False, allow_nan=False)
     write_tables(metrics, staging)
@@ -128,21 +136,41 @@ def _write_outputs(staging: str, metrics: dict, details: dict, loaded: dict, plo
         write_tum_poses(os.path.join(staging, "trajectories", f"{name}.tum"), ev.T_w_pred, stamps)
     if not plots:
         return
-    from raumvo_jax.eval import plots as P  # matplotlib only when plotting
-
     folder = os.path.join(staging, "plots")
     os.makedirs(folder)
-    align = metrics["align"]
-    for name, ev in details.items():
-        m = metrics["sequences"][name]
-        label = f"estimate ({align})"
-        t_err = "-" if m["t_err"] is None else f"{m['t_err']:.2f} %"
-        P.plot_trajectories(ev.T_w_gt, {label: ev.T_w_pred}, os.path.join(folder, f"{name}_trajectory.png"),
-                            title=f"sequence {name}: t_err {t_err}, ATE {m['ate']:.2f} m")
-        P.plot_segment_errors({label: m["per_length"]}, os.path.join(folder, f"{name}_segment_errors.png"),
-                              title=f"sequence {name}: error per segment length")
-        P.plot_rotation_errors({label: ev}, os.path.join(folder, f"{name}_rotation_errors.png"),
-                               title=f"sequence {name}: per-frame rotation error")
+    jobs = [(name, ev, metrics["sequences"][name], metrics["align"], folder) for name, ev in details.items()]
+    workers = min(len(jobs), _cpus())
+    # fork only a single-threaded process: never one that loaded JAX (a notebook, the tests)
+    if workers < 2 or "jax" in sys.modules or "fork" not in multiprocessing.get_all_start_methods():
+        for job in jobs:
+            _plot_sequence(job)
+        return
+    # The figures of one sequence are independent of the others': drawn by forked workers, one
+    # per CPU this process may run on (matplotlib is loaded once, before the fork).
+    from raumvo_jax.eval import plots  # noqa: F401
+
+    with multiprocessing.get_context("fork").Pool(workers) as pool:
+        pool.map(_plot_sequence, jobs, chunksize=1)
+
+
+def _cpus() -> int:
+    """The CPUs this process may run on (``taskset`` respected)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _plot_sequence(job) -> None:
+    """The three PNGs of one sequence: trajectory, error per segment length, per-frame rotation error."""
+    from raumvo_jax.eval import plots as P  # matplotlib only when plotting
+
+    name, ev, m, align, folder = job
+    label = f"estimate ({align})"
+    t_err = "-" if m["t_err"] is None else f"{m['t_err']:.2f} %"
+    P.plot_trajectories(ev.T_w_gt, {label: ev.T_w_pred}, os.path.join(folder, f"{name}_trajectory.png"),
+                        title=f"sequence {name}: t_err {t_err}, ATE {m['ate']:.2f} m")
+    P.plot_segment_errors({label: m["per_length"]}, os.path.join(folder, f"{name}_segment_errors.png"),
+                          title=f"sequence {name}: error per segment length")
+    P.plot_rotation_errors({label: ev}, os.path.join(folder, f"{name}_rotation_errors.png"),
+                           title=f"sequence {name}: per-frame rotation error")
 
 
 def _move_into(staging: str, out_dir: str) -> None:
@@ -172,14 +200,6 @@ def _move_into(staging: str, out_dir: str) -> None:
     shutil.rmtree(staging)
 
 
-def _in_out_dir(exc: OSError, staging: str, out_dir: str) -> OSError:
-    """``exc`` with a path inside the staging folder reported as the same path inside OUT_DIR."""
-    for name in (exc.filename, exc.filename2):
-        if exc.errno is not None and isinstance(name, str) and (name + os.sep).startswith(staging + os.sep):
-            return OSError(exc.errno, exc.strerror, out_dir + name[len(staging):])
-    return exc
-
-
 def run(args) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -188,8 +208,7 @@ def run(args) -> int:
         from tqdm import tqdm
 
         for name in tqdm(list(loaded), desc="evaluate", unit="seq", disable=None, leave=False):
-            gt, frames, pred, _ = loaded[name]
-            details[name] = evaluate_sequence_detailed(gt, pred, args.align, frames=frames)
+            details[name] = _evaluate_one(args, name, *loaded[name][:3])
     for w in caught:
         kind = "note" if issubclass(w.category, EvaluationNotice) else "warning"
         _note(f"{kind}: {w.message}")
@@ -208,7 +227,7 @@ def run(args) -> int:
         _write_outputs(staging, metrics, details, loaded, plots=not args.no_plots)
         _move_into(staging, out_dir)
     except OSError as exc:
-        raise _in_out_dir(exc, staging, out_dir) from exc
+        raise in_final_folder(exc, staging, out_dir) from exc
     finally:
         if os.path.exists(staging):
             shutil.rmtree(staging)

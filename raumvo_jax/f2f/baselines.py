@@ -1,6 +1,6 @@
 """Two-view baselines for the paper's comparisons (OpenCV, numpy float64, one pair at a time).
 
-- :func:`five_point`: ``cv2.findEssentialMat`` (RANSAC) + ``cv2.recoverPose``;
+- :func:`five_point`: ``cv2.findEssentialMat`` (RANSAC, LMedS or MAGSAC++) + ``cv2.recoverPose``;
 - :func:`pnp_from_depth`: ``cv2.solvePnPRansac`` on matches lifted to 3D with a
   depth map of image a;
 - :func:`align_translation_scale`: the paper's scale alignment (Discussion,
@@ -16,7 +16,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-__all__ = ["TwoViewPose", "five_point", "pnp_from_depth", "ScaleAlignment", "align_translation_scale"]
+__all__ = ["TwoViewPose", "five_point", "FIVE_POINT_METHODS", "pnp_from_depth", "ScaleAlignment",
+           "align_translation_scale"]
 
 
 class TwoViewPose(NamedTuple):
@@ -46,20 +47,31 @@ def _failed(n):
     return TwoViewPose(np.eye(3), np.zeros(3), np.zeros(n, bool), False)
 
 
-def five_point(keypoints_a, keypoints_b, K, *, threshold_px: float = 1.0, confidence: float = 0.999) -> TwoViewPose:
+# five_point's robust estimators by name: OpenCV's flags for cv2.findEssentialMat.
+FIVE_POINT_METHODS = {"ransac": cv2.RANSAC, "lmeds": cv2.LMEDS, "magsac": cv2.USAC_MAGSAC}
+
+
+def five_point(keypoints_a, keypoints_b, K, *, threshold_px: float = 1.0, confidence: float = 0.999,
+               method: str = "ransac") -> TwoViewPose:
     """Relative pose by Nister's five-point algorithm in RANSAC, then cheirality.
 
     keypoints_a, keypoints_b: (N, 2) pixels; K: (3, 3). OpenCV's
     ``recoverPose(E, points1, points2)`` returns ``(R, t)`` with
     ``x2 ~ R x1 + t``; passing image b as "1" and a as "2" gives ``R_a_b`` and
-    the unit ``t_a_b`` directly. Fewer than 5 matches: ``success=False``.
+    the unit ``t_a_b`` directly. method: a key of :data:`FIVE_POINT_METHODS` (``"ransac"``, plain
+    RANSAC; ``"magsac"``, OpenCV's USAC MAGSAC++, whose ``threshold_px`` is the largest residual
+    it marginalises over; ``"lmeds"``, least median, which ignores ``threshold_px``). Fewer than
+    5 matches: ``success=False``.
     """
+    if method not in FIVE_POINT_METHODS:
+        raise ValueError(f"f2f.baselines.five_point: argument 'method' must be one of "
+                         f"{', '.join(FIVE_POINT_METHODS)}, got {method!r}")
     kpa, kpb, K = _check_matches("five_point", keypoints_a, keypoints_b, K)
     n = kpa.shape[0]
     if n < 5 or not (np.all(np.isfinite(kpa)) and np.all(np.isfinite(kpb))):
         return _failed(n)
     try:  # degenerate point sets make OpenCV's solvers raise: a failed estimate, not an error
-        E, mask = cv2.findEssentialMat(kpb, kpa, K, method=cv2.RANSAC, prob=confidence, threshold=threshold_px)
+        E, mask = cv2.findEssentialMat(kpb, kpa, K, method=FIVE_POINT_METHODS[method], prob=confidence, threshold=threshold_px)
         if E is None or E.shape != (3, 3):
             return _failed(n)
         _, R, t, mask_pose = cv2.recoverPose(E, kpb, kpa, K, mask=mask.copy())
@@ -181,27 +193,10 @@ def align_translation_scale(
     if n < 8:
         return fail
     if translation_dir is None or rotation is None:
-        fx = K[0, 0]
-        best = None
-        for _ in range(essential_trials):
-            idx = rng.choice(n, max(5, int(round(essential_fraction * n))), replace=False)
-            try:  # a degenerate subset makes OpenCV's polynomial solver raise: skip that trial
-                E, mask = cv2.findEssentialMat(kpb[idx], kpa[idx], K, method=cv2.RANSAC, prob=0.999,
-                                               threshold=essential_threshold * fx)
-            except cv2.error:
-                continue
-            if E is None or E.shape != (3, 3):
-                continue
-            count = int(mask.sum())
-            if best is None or count > best[0]:
-                best = (count, E)
-        if best is None:
+        pose = _essential_pose(kpa, kpb, K, rng, essential_trials, essential_fraction, essential_threshold)
+        if pose is None:
             return fail
-        try:
-            _, R, t, _ = cv2.recoverPose(best[1], kpb, kpa, K)
-        except cv2.error:
-            return fail
-        R, t = R, t.ravel()
+        R, t = pose
     else:
         R = np.asarray(rotation, np.float64)
         t = np.asarray(translation_dir, np.float64)
@@ -213,17 +208,50 @@ def align_translation_scale(
         return fail._replace(cheirality_fraction=fraction)
     rays = np.linalg.solve(K, np.concatenate([kpa, np.ones((n, 1))], 1).T).T
     Y = rays * depth[:, None]
-    Xt, Yd = X[front], Y[front]
-    best_s, best_delta = float("nan"), np.inf
-    m = Xt.shape[0]
-    for _ in range(line_trials):
-        idx = rng.choice(m, max(1, int(round(line_fraction * m))), replace=False)
-        s = _ransac_scale(Xt[idx], Yd[idx], rng)
-        if np.isfinite(s) and abs(1.0 - s) < best_delta:
-            best_s, best_delta = s, abs(1.0 - s)
+    best_s, best_delta = _closest_to_one_scale(X[front], Y[front], rng, line_trials, line_fraction)
     if not np.isfinite(best_s) or best_delta > max_delta:
         return ScaleAlignment(fallback, best_s, False, fraction)
     return ScaleAlignment(best_s * t, best_s, True, fraction)
+
+
+def _essential_pose(kpa, kpb, K, rng, trials, fraction, threshold):
+    """``(R (3, 3), t (3,))`` from the essential matrix with the most RANSAC inliers over
+    ``trials`` subsets of ``fraction`` of the matches (threshold in normalised
+    coordinates), decomposed by ``recoverPose``; None when every trial or the decomposition fails."""
+    n = kpa.shape[0]
+    best = None
+    for _ in range(trials):
+        idx = rng.choice(n, max(5, int(round(fraction * n))), replace=False)
+        try:  # a degenerate subset makes OpenCV's polynomial solver raise: skip that trial
+            E, mask = cv2.findEssentialMat(kpb[idx], kpa[idx], K, method=cv2.RANSAC, prob=0.999,
+                                           threshold=threshold * K[0, 0])
+        except cv2.error:
+            continue
+        if E is None or E.shape != (3, 3):
+            continue
+        count = int(mask.sum())
+        if best is None or count > best[0]:
+            best = (count, E)
+    if best is None:
+        return None
+    try:
+        _, R, t, _ = cv2.recoverPose(best[1], kpb, kpa, K)
+    except cv2.error:
+        return None
+    return R, t.ravel()
+
+
+def _closest_to_one_scale(Xt, Yd, rng, trials, fraction):
+    """``(s, |1 - s|)``: of ``trials`` RANSAC line fits ``Yd = s Xt`` (:func:`_ransac_scale`) on
+    subsets of ``fraction`` of the points, the finite scale closest to 1 (nan, inf if none)."""
+    best_s, best_delta = float("nan"), np.inf
+    m = Xt.shape[0]
+    for _ in range(trials):
+        idx = rng.choice(m, max(1, int(round(fraction * m))), replace=False)
+        s = _ransac_scale(Xt[idx], Yd[idx], rng)
+        if np.isfinite(s) and abs(1.0 - s) < best_delta:
+            best_s, best_delta = s, abs(1.0 - s)
+    return best_s, best_delta
 
 
 def _ransac_scale(X, Y, rng, trials: int = 50, tol: float = 0.1):

@@ -37,6 +37,7 @@ import jax
 from raumvo_jax import configs
 from raumvo_jax._atomic import atomic_write_text
 from raumvo_jax.train import distributed
+from raumvo_jax.train._matched import check_matched_pairs
 from raumvo_jax.train.checkpoint import (discard_after, latest_step, restore_checkpoint, save_checkpoint,
                                          write_run_config)
 from raumvo_jax.train.crash_points import crash_point
@@ -93,7 +94,7 @@ def open_training_data(data_config, eval_config, data_root, *, need_matches: boo
                 caches = None
                 break
             try:
-                caches.append(load_match_cache(path, expect=expect))
+                caches.append(load_match_cache(path, expect=expect, sequence=seq))  # stale: refused
             except ValueError as exc:  # another matcher's cache (config data.matcher), or not a cache
                 raise TrainingError(f"{exc} (config data.matcher {matcher!r})" if matcher else str(exc)) from None
     eval_names = eval_config.sequences or names
@@ -135,11 +136,13 @@ def _prepare_workdir(workdir: pathlib.Path, config, overwrite: bool) -> bool:
 
 
 def _truncate_log(path: pathlib.Path, key: str, last: int) -> None:
-    """Keep the records of ``path`` (JSON lines) whose ``key`` is at most ``last``; drop the rest.
+    """Keep the records of ``path`` (JSON lines) whose ``key`` is at most ``last``, one per ``key``
+    (the last written) in ``key`` order; drop the rest.
 
-    The records written after the checkpoint being resumed (they will be written again), and a
-    last line without its newline (a write cut by a kill). Rewritten atomically, so a kill
-    here leaves the old file or the new one.
+    The records written after the checkpoint being resumed (they will be written again), a
+    last line without its newline (a write cut by a kill), and the repeats two runs writing
+    into one folder at once left (before ``raumvo train`` locked its folder). Rewritten
+    atomically, so a kill here leaves the old file or the new one.
     """
     if not path.is_file():
         return
@@ -147,7 +150,7 @@ def _truncate_log(path: pathlib.Path, key: str, last: int) -> None:
     lines = text.splitlines(keepends=True)
     if lines and not lines[-1].endswith("\n"):
         lines.pop()
-    kept = []
+    kept = {}
     for number, line in enumerate(lines, 1):
         if not line.strip():
             continue
@@ -157,9 +160,10 @@ def _truncate_log(path: pathlib.Path, key: str, last: int) -> None:
             raise TrainingError(f"{path}: line {number} is not a JSON record ({exc.msg}); "
                                 f"a kill only cuts the last line: repair or remove it") from None
         if record.get(key, -1) <= last:
-            kept.append(line)
-    if "".join(kept) != text:
-        atomic_write_text(path, "".join(kept))
+            kept[record.get(key, -1)] = line  # one per step / epoch: the last written (two runs at once)
+    kept = "".join(line for _, line in sorted(kept.items()))
+    if kept != text:
+        atomic_write_text(path, kept)
 
 
 def _append_record(log, record: dict) -> None:
@@ -436,10 +440,11 @@ def train(config, data_root, workdir, *, evaluate: Callable | None = None, data=
     if config.train.batch_size % mesh.devices.size:
         raise TrainingError(f"config train.batch_size {config.train.batch_size} does not divide over "
                             f"{mesh.devices.size} devices")
+    check_matched_pairs(data[1], config)
+    loader, logs = _make_loader(config, data[0], data[1]), []
     primary = distributed.is_primary()
     resume = _open_workdir(workdir, config, overwrite, primary)
     progress = progress and primary
-    loader, logs = _make_loader(config, data[0], data[1]), []
     try:
         state, meta = _initial_state(config, workdir, resume, loader, primary)
         state = replicate(state, mesh)
