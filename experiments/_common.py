@@ -1,5 +1,7 @@
-"""What every experiment script shares: inputs (synthetic world or KITTI), odometry runs,
-scoring, markdown + CSV tables, PNG plots, and the line that says where they are.
+"""The tables of the paper, as the experiment scripts build them: their inputs (synthetic world
+or KITTI), the labelled odometry settings of a table (each run by
+``raumvo_jax.evaluation.evaluate_checkpoint``), markdown + CSV tables beside the published
+numbers, PNG plots, and the line that says where they are.
 
 An experiment script defines a ``CONFIG`` dict and a ``main(argv=None) -> dict`` that calls,
 in order, :func:`parse_args`, :func:`prepare` (the synthetic world, its matches and a small
@@ -32,13 +34,14 @@ if str(HERE) not in sys.path:
 
 import paper_numbers  # noqa: E402
 
-from raumvo_jax import odometry  # noqa: E402
-from raumvo_jax._atomic import atomic_write_json, atomic_write_text  # noqa: E402
+from raumvo_jax import evaluation, odometry  # noqa: E402
 from raumvo_jax.eval.tables import (  # noqa: E402
     comparison_csv,
     comparison_markdown,
     rows_from_evaluation,
 )
+from raumvo_jax.features import cache_folder, default_cache_path  # noqa: E402
+from raumvo_jax.outputs import atomic_write_json, atomic_write_text  # noqa: E402
 
 METRICS = paper_numbers.METRICS
 METRIC_LABELS = paper_numbers.METRIC_LABELS
@@ -67,7 +70,7 @@ class Setup:
     sequences: list[str]           # evaluated sequences
     ground_truth: dict[str, np.ndarray]
     checkpoint: str
-    matches: str                   # folder of NN.npz match caches
+    matches: str                   # folder of NN.npz match caches (ROOT/matches: features.cache_folder)
     synthetic: bool
     out: pathlib.Path
     work: pathlib.Path
@@ -75,6 +78,18 @@ class Setup:
     models: dict = dataclasses.field(default_factory=dict)
     image_size: tuple = (640, 192)
     train_sequences: list = dataclasses.field(default_factory=list)
+
+    def model(self, which: str):
+        """``load_model(checkpoint, which)``, loaded once per setup (its compiled functions kept)."""
+        if which not in self.models:
+            from raumvo_jax.train import load_model
+
+            self.models[which] = load_model(self.checkpoint, which)
+        return self.models[which]
+
+    def open_sequences(self) -> list:
+        """The evaluated sequences, opened and checked (``raumvo_jax.evaluation.open_sequences``)."""
+        return evaluation.open_sequences(self.root, self.sequences)
 
 
 def parse_args(name: str, description: str, config: dict, argv=None) -> argparse.Namespace:
@@ -105,48 +120,27 @@ def parse_args(name: str, description: str, config: dict, argv=None) -> argparse
 
 # ----------------------------------------------------------------------------- running
 
-def run_modes(setup: Setup, runs: dict[str, dict], model=None) -> dict[str, dict[str, odometry.OdometryResult]]:
-    """Run odometry for every labelled setting over every sequence of ``setup``.
+def run_modes(setup: Setup, runs: dict[str, dict], model=None) -> dict[str, evaluation.Report]:
+    """Each labelled setting of a table on every sequence of ``setup``: ``{label: Report}``
+    (``raumvo_jax.evaluation.evaluate_checkpoint``: odometry and KITTI metrics, no depth).
 
     runs: ``{label: {"which": "raumvo" | "simple_mono_vo", **OdometrySettings fields}}``;
     ``model`` (a ``raumvo_jax.train.Model``) replaces the checkpoint's when given.
-    Trajectories go to ``setup.out / "trajectories" / label``. Returns {label: {seq: result}}.
+    Trajectories go to ``setup.out / "trajectories" / label``.
     """
-    from raumvo_jax import data
-    from raumvo_jax.features import load_match_cache
-
-    out: dict[str, dict[str, odometry.OdometryResult]] = {}
+    sequences = setup.open_sequences()
+    out = {}
     for label, spec in runs.items():
         spec = dict(spec)
         which = spec.pop("which", "raumvo")
-        settings = odometry.OdometrySettings(**spec)
-        run_model = model if model is not None else load_model_cached(setup, which)
-        out[label] = {}
-        for name in setup.sequences:
-            seq = data.open_kitti_sequence(setup.root, name)
-            cache = None
-            if settings.mode in odometry.MODES_NEEDING_MATCHES:
-                cache = load_match_cache(os.path.join(setup.matches, f"{name}.npz"))
-            if setup.progress:
-                print(f"  {label}: sequence {name} ({settings.mode}, F2F start {settings.f2f_init})", flush=True)
-            res = odometry.run_sequence(seq, run_model, settings, match_cache=cache, progress=setup.progress)
-            odometry.save_result(setup.out / "trajectories" / label, res)
-            out[label][name] = res
+        settings = evaluation.EvaluationSettings(odometry=odometry.OdometrySettings(**spec), depth=False)
+        if setup.progress:
+            print(f"  {label}: sequences {', '.join(setup.sequences)} ({settings.odometry.mode}, F2F start "
+                  f"{settings.odometry.f2f_init})", flush=True)
+        out[label] = evaluation.evaluate_checkpoint(model if model is not None else setup.model(which), sequences,
+                                                    settings, matches=setup.matches, progress=setup.progress)
+        out[label].save(setup.out / "trajectories" / label, timestamps=False)
     return out
-
-
-_MODELS: dict[tuple[str, str], object] = {}
-
-
-def load_model_cached(setup: Setup, which: str):
-    """``load_model(setup.checkpoint, which)``, once per process: the scripts of one session
-    (and the tests) share the loaded networks and their compiled functions."""
-    key = (os.path.abspath(os.fspath(setup.checkpoint)), which)
-    if key not in _MODELS:
-        from raumvo_jax.train import load_model
-
-        _MODELS[key] = load_model(setup.checkpoint, which)
-    return _MODELS[key]
 
 
 def score(setup: Setup, trajectories: dict[str, np.ndarray]) -> dict:
@@ -156,8 +150,9 @@ def score(setup: Setup, trajectories: dict[str, np.ndarray]) -> dict:
     return evaluate({k: setup.ground_truth[k] for k in trajectories}, trajectories, align="7dof")
 
 
-def score_runs(setup: Setup, results: dict[str, dict[str, odometry.OdometryResult]]) -> dict[str, dict]:
-    return {label: score(setup, {k: r.T_w_cam for k, r in per_seq.items()}) for label, per_seq in results.items()}
+def score_runs(reports: dict[str, evaluation.Report]) -> dict[str, dict]:
+    """``{label: metrics.json dict}`` of :func:`run_modes`'s reports (``Report.kitti``)."""
+    return {label: report.kitti() for label, report in reports.items()}
 
 
 # ----------------------------------------------------------------------------- tables
@@ -270,19 +265,15 @@ def depth_by_run(setup: Setup, runs: dict[str, dict]) -> dict[str, dict[str, dic
     """``{label: {sequence: {scaling: scores} or None}}``: the depth errors of each run's
     checkpoint (``runs[label]["which"]``, each scored once) on every sequence of ``setup``,
     None for a sequence without ground-truth depth (KITTI here; the synthetic world has its
-    ``depth/`` folders). ``raumvo_jax._epoch_eval.sequence_depth_scores``: all frames,
-    Monodepth2's range, per-image and per-sequence median scaling."""
-    from raumvo_jax import data
-    from raumvo_jax._epoch_eval import sequence_depth_scores
-
+    ``depth/`` folders): ``raumvo_jax.evaluation.evaluate_depth`` (all frames, Monodepth2's
+    range, per-image and per-sequence median scaling)."""
+    sequences = setup.open_sequences()
     by_which: dict[str, dict] = {}
     out = {}
     for label, spec in runs.items():
         which = spec.get("which", "raumvo")
         if which not in by_which:
-            model = load_model_cached(setup, which)
-            by_which[which] = {name: sequence_depth_scores(model, data.open_kitti_sequence(setup.root, name))
-                               for name in setup.sequences}
+            by_which[which] = evaluation.evaluate_depth(setup.model(which), sequences)
         out[label] = by_which[which]
     return out
 
@@ -316,14 +307,15 @@ def run_table_experiment(name: str, description: str, config: dict, paper_table:
     of each run's checkpoint (:func:`depth_by_run`) follow the odometry table in ``NAME.md``
     (:func:`depth_table`) and go to ``NAME.json`` under ``"depth"``.
 
-    Returns ``{"scores": {label: evaluate dict}, "paths": [...], "results": {label: {seq:
-    OdometryResult}}, "depth": depth_by_run's dict or None}``.
+    Returns ``{"scores": {label: evaluate dict}, "paths": [...], "reports": {label: Report},
+    "results": {label: {seq: OdometryResult}}, "depth": depth_by_run's dict or None}``.
     """
     started = time.time()
     args = parse_args(name, description, config, argv)
     setup = prepare(args, config, kitti_sequences=config["kitti_sequences"])
-    results = run_modes(setup, config["runs"])
-    scores = score_runs(setup, results)
+    reports = run_modes(setup, config["runs"])
+    results = {label: report.results for label, report in reports.items()}
+    scores = score_runs(reports)
     depth = depth_by_run(setup, config["runs"]) if config.get("depth") else None
     where = "synthetic world" if setup.synthetic else "KITTI"
     paths = write_scores_table(setup, name, title.format(where=where), scores, config["runs"], paper_table,
@@ -331,14 +323,13 @@ def run_table_experiment(name: str, description: str, config: dict, paper_table:
                                notes=() if depth is None else (depth_table(depth),))
     if extra_tables is not None:
         paths += extra_tables(setup, results)
-    paths += plot_trajectories(setup, {label: {k: r.T_w_cam for k, r in res.items()} for label, res in results.items()},
-                               name)
-    record = {"scores": scores, "runs": config["runs"], "fallbacks": fallbacks(results)}
+    paths += plot_trajectories(setup, {label: report.trajectories for label, report in reports.items()}, name)
+    record = {"scores": scores, "runs": config["runs"], "fallbacks": {label: r.counts for label, r in reports.items()}}
     if depth is not None:
         record["depth"] = depth
     paths.append(write_json(setup.out, name, record))
     report(name, paths, started)
-    return {"scores": scores, "paths": paths, "results": results, "depth": depth}
+    return {"scores": scores, "paths": paths, "reports": reports, "results": results, "depth": depth}
 
 
 def run_script(main) -> None:
@@ -351,11 +342,6 @@ def run_script(main) -> None:
     except (FileNotFoundError, NotADirectoryError, DataError, ValueError) as exc:
         print(f"{pathlib.Path(sys.argv[0]).name}: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
-
-
-def fallbacks(results: dict[str, dict[str, odometry.OdometryResult]]) -> dict:
-    """{label: {seq: {"rotation_source": {...}, "translation_source": {...}}}} for the JSON record."""
-    return {label: {name: res.counts for name, res in per_seq.items()} for label, per_seq in results.items()}
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -393,7 +379,7 @@ def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkp
         gt = _ground_truth("--kitti", root, seqs)
         return Setup(root=root, sequences=seqs, ground_truth=gt,
                      checkpoint=None if args.checkpoint is None else os.fspath(args.checkpoint),
-                     matches=os.path.join(root, "matches"), synthetic=False, out=args.out, work=args.work,
+                     matches=str(cache_folder(root)), synthetic=False, out=args.out, work=args.work,
                      progress=progress, train_sequences=list(paper_numbers.SEQUENCES[:9]))
     if getattr(args, "world_root", None):
         from raumvo_jax.data import DataError, split_names
@@ -412,7 +398,7 @@ def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkp
         except DataError:  # a world of test sequences only: the table experiments need none
             train_sequences = []
         return Setup(root=root, sequences=seqs, ground_truth=gt, checkpoint=checkpoint,
-                     matches=os.path.join(root, "matches"), synthetic=True, out=args.out, work=args.work,
+                     matches=str(cache_folder(root)), synthetic=True, out=args.out, work=args.work,
                      progress=progress, image_size=size, train_sequences=train_sequences)
     world = WORLDS[args.world]
     root, checkpoint = prepare_synthetic(args.work / args.world, world, progress=progress,
@@ -420,7 +406,7 @@ def prepare(args: argparse.Namespace, config: dict, kitti_sequences, need_checkp
     seqs = list(args.seqs or [f"{i:02d}" for i in world["test"]])
     gt = {name: read_kitti_poses(os.path.join(root, "poses", f"{name}.txt")) for name in seqs}
     return Setup(root=root, sequences=seqs, ground_truth=gt, checkpoint=checkpoint,
-                 matches=os.path.join(root, "matches"), synthetic=True, out=args.out, work=args.work,
+                 matches=str(cache_folder(root)), synthetic=True, out=args.out, work=args.work,
                  progress=progress, image_size=tuple(world["image_size"]),
                  train_sequences=[f"{i:02d}" for i in world["train"]])
 
@@ -429,7 +415,7 @@ def prepare_synthetic(work: pathlib.Path, world: dict, *, progress: bool = True,
                       need_checkpoint: bool = True) -> tuple[str, str | None]:
     """Render, match and (unless ``checkpoint`` is given) train once; reused from ``work``."""
     from raumvo_jax.data import prepare_world
-    from raumvo_jax.demo import train_small  # the training config part belongs to helper cfg
+    from raumvo_jax.evaluation import train_small
     from raumvo_jax.features import match_world
 
     root = work / "world"
@@ -458,7 +444,7 @@ def training_batches(setup: "Setup", train_config: dict, count: int, seed: int) 
 
     names = setup.train_sequences or setup.sequences
     seqs = [data.open_kitti_sequence(setup.root, n) for n in names]
-    caches = [load_match_cache(os.path.join(setup.matches, f"{n}.npz")) for n in names]
+    caches = [load_match_cache(default_cache_path(setup.root, n, setup.matches)) for n in names]
     d, t = train_config["data"], train_config["train"]
     batch_size = int(t["batch_size"])
     loader = data.TripletLoader(seqs, batch_size=batch_size, image_size=tuple(d["image_size"]),

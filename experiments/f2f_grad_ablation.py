@@ -119,9 +119,9 @@ def main(argv=None, config=CONFIG) -> dict:
         host = jax.device_get(state)
         model = model_from_state(cfg, host.params, host.batch_stats, which=f"ablation_{adjoint}")
         label = f"RAUM-VO ({adjoint})"
-        results = _common.run_modes(setup, {label: {"mode": "raumvo", "max_matches": cfg.data.max_matches}},
+        reports = _common.run_modes(setup, {label: {"mode": "raumvo", "max_matches": cfg.data.max_matches}},
                                     model=model)
-        final[adjoint] = _common.score_runs(setup, results)[label]
+        final[adjoint] = _common.score_runs(reports)[label]
 
     columns = list(config["adjoints"])
     rows = []

@@ -29,7 +29,7 @@ def main(argv=None, config=CONFIG) -> dict:
     started = time.time()
     args = _common.parse_args("gt_substitution", __doc__.splitlines()[0], config, argv)
     setup = _common.prepare(args, config, kitti_sequences=config["kitti_sequences"])
-    results = _common.run_modes(setup, {"Simple-Mono-VO": config["run"]})["Simple-Mono-VO"]
+    results = _common.run_modes(setup, {"Simple-Mono-VO": config["run"]})["Simple-Mono-VO"].results
     trajectories = {}
     for label, part in config["rows"].items():
         trajectories[label] = {}

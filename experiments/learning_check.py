@@ -29,34 +29,28 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True)
-    parser.add_argument("--data", required=True, help="KITTI-layout root of the test sequences (matches in ROOT/matches)")
+    parser.add_argument("--data", required=True,
+                        help="KITTI-layout root of the test sequences (matches in ROOT/matches)")
     parser.add_argument("--seqs", nargs="*", default=None)
     parser.add_argument("--out", default=None)
     parser.add_argument("--f2f-robust", default=None, metavar="MODE",
                         help="F2F's robust mode at inference (e.g. consensus); default: the run's f2f.robust")
     args = parser.parse_args(argv)
 
-    from raumvo_jax import odometry
-    from raumvo_jax._atomic import atomic_write_text
-    from raumvo_jax._epoch_eval import mean_depth_scores, odometry_settings, sequence_depth_scores
-    from raumvo_jax.data import open_kitti_sequence, split_names
+    from raumvo_jax import evaluation
+    from raumvo_jax.data import split_names
     from raumvo_jax.eval import average_metrics, evaluate_sequence
-    from raumvo_jax.features.cache import load_match_cache
+    from raumvo_jax.features import cache_folder
     from raumvo_jax.geometry import se3
+    from raumvo_jax.outputs import atomic_write_text
     from raumvo_jax.train import load_model
     from raumvo_jax.train.checkpoint import latest_step
 
     names = args.seqs or split_names(args.data, "all")
-    sequences = [open_kitti_sequence(args.data, n) for n in names]
-    caches = {}
-    for seq in sequences:
-        path = os.path.join(args.data, "matches", f"{seq.name}.npz")
-        if os.path.isfile(path):
-            caches[seq.name] = load_match_cache(path)
+    sequences = evaluation.open_sequences(args.data, names)
 
-    def scores(seq, T_w_cam):  # the sequence's KITTI metrics without the per-length table
-        m = evaluate_sequence(seq.poses, T_w_cam, align="7dof")
-        return {k: v for k, v in m.items() if k != "per_length"}
+    def no_table(metrics):  # the sequence's KITTI metrics without the per-length table
+        return {k: v for k, v in metrics.items() if k != "per_length"}
 
     def summary(per_seq):  # the paper's plain means (None where a sequence has none)
         return {**average_metrics(per_seq, list(per_seq)), "sequences": per_seq}
@@ -68,31 +62,27 @@ def main(argv=None) -> int:
         n = seq.num_frames
         T_rel = np.broadcast_to(np.eye(4), (n - 1, 4, 4)).copy()
         T_rel[:, 2, 3] = 1.0
-        per_seq[seq.name] = scores(seq, se3.accumulate(T_rel))
+        per_seq[seq.name] = no_table(evaluate_sequence(seq.poses, se3.accumulate(T_rel), align="7dof"))
     results["constant_velocity"] = {**summary(per_seq), "depth": None}
     depth_of = {}  # which -> the checkpoint's depth errors (one depth network per checkpoint)
-    # the odometry of `raumvo odometry`, with the settings the run trained with
+    # the odometry of `raumvo odometry`, with the settings the run trained with; a sequence
+    # without a match cache runs the pose network alone
     for which, label, mode in (("simple_mono_vo", "simple_mono_vo", "pose_net"), ("raumvo", "raumvo_network", "pose_net"),
                                ("raumvo", "raumvo", "raumvo")):
         if latest_step(args.run, which) is None:
             continue
         model = load_model(args.run, which)
-        per_seq, used = {}, []
-        for seq in sequences:
-            seq_mode = mode if seq.name in caches else "pose_net"
-            settings = odometry_settings(model.config, seq_mode)
-            if args.f2f_robust is not None:
-                settings = dataclasses.replace(settings, f2f_robust=args.f2f_robust)
-            result = odometry.run_sequence(seq, model, settings, match_cache=caches.get(seq.name), progress=False)
-            per_seq[seq.name] = scores(seq, result.T_w_cam)
-            if mode == "raumvo":
-                used.append(result.diagnostics.rotation_source == "f2f")
+        odo = evaluation.odometry_settings(model.config, mode)
+        if args.f2f_robust is not None:
+            odo = dataclasses.replace(odo, f2f_robust=args.f2f_robust)
+        settings = evaluation.EvaluationSettings(odometry=odo, depth=False, missing_matches="pose_net")
+        report = evaluation.evaluate_checkpoint(model, sequences, settings, matches=cache_folder(args.data))
         if which not in depth_of:
-            per_depth = {seq.name: sequence_depth_scores(model, seq) for seq in sequences}
-            means = mean_depth_scores(per_depth)
+            per_depth = evaluation.evaluate_depth(model, sequences)
+            means = evaluation.mean_depth_scores(per_depth)
             depth_of[which] = None if means is None else {**means, "sequences": per_depth}
-        results[label] = {**summary(per_seq), "epoch": model.meta.get("epoch"),
-                          "f2f_success": float(np.mean(np.concatenate(used))) if used else None,
+        results[label] = {**summary({name: no_table(m) for name, m in report.metrics.items()}),
+                          "epoch": model.meta.get("epoch"), "f2f_success": report.f2f_success,
                           "depth": depth_of[which]}
     print(f"{'method':<20} {'t_err %':>8} {'r_err deg/100m':>15} {'ATE m':>8} {'abs_rel med':>12} "
           f"{'abs_rel seq':>12} {'a1 med':>7}")

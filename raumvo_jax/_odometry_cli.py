@@ -52,7 +52,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _open_sources(args):
-    from raumvo_jax import data
+    """The sequences of ``--data`` / ``--images``, each checked, and where each one's match cache is:
+    ``--matches FOLDER/NN.npz``, else ``ROOT/matches/NN.npz`` (``features.default_cache_path``)
+    or ``IMAGES/matches.npz`` for a folder of images."""
+    from raumvo_jax import data, evaluation
+    from raumvo_jax.features import default_cache_path
 
     if args.images is not None:
         if args.intrinsics is None:
@@ -61,37 +65,32 @@ def _open_sources(args):
             raise UserError("--seqs belongs to --data; --images reads one folder")
         seq = data.open_image_folder(args.images, tuple(args.intrinsics), stride=args.stride, min_frames=2)
         odometry.check_sequence_for_odometry(seq)
-        cache = os.path.join(args.matches or args.images, "matches.npz" if args.matches is None else f"{seq.name}.npz")
-        return [(seq, cache)]
+        cache = os.path.join(args.images, "matches.npz") if args.matches is None else \
+            default_cache_path(None, seq.name, args.matches)
+        return [seq], {seq.name: os.fspath(cache)}
     if args.intrinsics is not None:
         raise UserError("--intrinsics belongs to --images; --data reads calib.txt")
-    out = []
-    for name in args.seqs or ["09", "10"]:
-        seq = data.open_kitti_sequence(args.data, name, stride=args.stride)
-        odometry.check_sequence_for_odometry(seq)
-        out.append((seq, os.path.join(args.matches or os.path.join(args.data, "matches"), f"{name}.npz")))
-    return out
+    sequences = evaluation.open_sequences(args.data, args.seqs or ["09", "10"], stride=args.stride)
+    return sequences, {s.name: os.fspath(default_cache_path(args.data, s.name, args.matches)) for s in sequences}
 
 
 def run(args) -> int:
+    from raumvo_jax import evaluation
+
     settings = odometry.OdometrySettings(mode=args.mode, f2f_init=args.f2f_init, scale_source=args.scale_source,
                                          batch_size=args.batch_size, max_matches=args.max_matches,
                                          confidence_threshold=args.confidence, f2f_robust=args.f2f_robust)
     if args.stride < 1:
         raise UserError(f"--stride must be >= 1, got {args.stride}")
     odometry.check_estimators(settings)
-    sources = _open_sources(args)  # every sequence checked before the model is loaded
-
-    needs_matches = args.mode in odometry.MODES_NEEDING_MATCHES
+    sequences, paths = _open_sources(args)  # every sequence checked before the model is loaded
     caches = {}
-    if needs_matches:
-        from raumvo_jax.features import load_match_cache
-
-        for seq, path in sources:
-            if os.path.exists(path):
-                caches[seq.name] = load_match_cache(path)
-            elif args.matcher is None:
-                raise UserError(odometry.missing_matches_message(seq.name, args.data) + f" (looked for {path})")
+    if args.mode in odometry.MODES_NEEDING_MATCHES:
+        caches = evaluation.load_match_caches(sequences, paths)
+        for seq in sequences:
+            if seq.name not in caches and args.matcher is None:
+                raise UserError(odometry.missing_matches_message(seq.name, args.data)
+                                + f" (looked for {paths[seq.name]})")
 
     from raumvo_jax.train.model import load_model_for_command
 
@@ -100,16 +99,18 @@ def run(args) -> int:
     model = load_model_for_command(args.checkpoint, which, depth_for=f"--mode {args.mode}" if needs_depth else None)
 
     os.makedirs(args.out, exist_ok=True)
-    for seq, _ in sources:
-        result = odometry.run_sequence(seq, model, settings, match_cache=caches.get(seq.name), matcher=args.matcher,
-                                       frame_stride=args.stride, progress=not args.no_progress, data_root=args.data)
-        stamps = seq.times if seq.times is not None else None
-        paths = odometry.save_result(args.out, result, timestamps=stamps, frame_stride=args.stride)
-        s = result.summary()
+
+    def write(report) -> None:  # each sequence's files as soon as it is done
+        written = report.save(args.out)
+        s = report.result.summary()
         fallback = ""
         if args.mode in odometry.MODES_USING_F2F:
             fallback = f", F2F fell back to the pose network on {s['f2f_failed']} of {s['pairs']} pairs"
-        print(f"{seq.name}: {s['frames']} frames in {s['timings_s']['total']:.1f} s{fallback} -> {paths['kitti']}")
+        print(f"{report.name}: {s['frames']} frames in {s['timings_s']['total']:.1f} s{fallback} -> {written['kitti']}")
+
+    only_odometry = evaluation.EvaluationSettings(odometry=settings, metrics=False, depth=False)
+    evaluation.evaluate_checkpoint(model, sequences, only_odometry, matches=caches, matcher=args.matcher,
+                                   progress=not args.no_progress, on_sequence=write)
     print(f"trajectories in {args.out} (KITTI .txt, TUM .tum, per-pair .diagnostics.csv); "
           f"score them with `raumvo evaluate`")
     return 0

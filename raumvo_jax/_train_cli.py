@@ -1,7 +1,7 @@
 """``raumvo train``: train (or resume) a run from a config, with the per-epoch odometry.
 
 The command line layer joins training (:mod:`raumvo_jax.train`) and odometry
-(:mod:`raumvo_jax._epoch_eval`); ``--config`` is a packaged config name or a config file,
+(:mod:`raumvo_jax.evaluation`); ``--config`` is a packaged config name or a config file,
 ``--config.a.b=value`` overrides are parsed by the field's type (:mod:`raumvo_jax.configs`).
 """
 
@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from raumvo_jax import configs
-    from raumvo_jax._epoch_eval import train_evaluated
+    from raumvo_jax.evaluation import train_evaluated
     from raumvo_jax.train import distributed
     from raumvo_jax.train.loop import plot_run
 

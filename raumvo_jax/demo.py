@@ -25,6 +25,7 @@ how well RAUM-VO does: for that, train longer (``raumvo train --config cpu_small
 from __future__ import annotations
 
 import argparse
+import contextlib
 import pathlib
 import shutil
 import time
@@ -68,9 +69,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true")
 
 
-def _stage(number: int, text: str) -> float:
+@contextlib.contextmanager
+def _stage(timings: dict, key: str, number: int, text: str):
+    """Print ``[number/5] text`` and record the block's seconds as ``timings[key]``."""
     print(f"[{number}/5] {text}", flush=True)
-    return time.perf_counter()
+    started = time.perf_counter()
+    yield
+    timings[key] = time.perf_counter() - started
 
 
 def run(args) -> int:
@@ -98,6 +103,10 @@ def run(args) -> int:
     return 0
 
 
+# The demo's two runs of the test sequence: (label, checkpoint, odometry mode).
+RUNS = (("Simple-Mono-VO (pose_net)", "simple_mono_vo", "pose_net"), ("RAUM-VO (raumvo)", "raumvo", "raumvo"))
+
+
 def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], test_frames: int = DEMO["test_frames"],
              train_minutes: float = DEMO["train_minutes"], progress: bool = True, train_overrides=(),
              settings: dict | None = None) -> dict:
@@ -105,95 +114,112 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], test_frames: in
 
     settings: :data:`DEMO` (default) or a dict with its keys (the tests' tiny world and config).
     """
-    from raumvo_jax import data, eval as rv_eval, odometry
-    from raumvo_jax._epoch_eval import sequence_depth_scores
-    from raumvo_jax.data import prepare_world
-    from raumvo_jax.features import match_world
+    from raumvo_jax.evaluation import train_small
+    from raumvo_jax.features import cache_folder
 
     demo = DEMO if settings is None else settings
     out = pathlib.Path(out)
-    world = out / "world"
-    test_world = out / "test_world"
-    checkpoint = out / "checkpoint"
-    trajectories = out / "trajectories"
+    world, test_world, checkpoint = out / "world", out / "test_world", out / "checkpoint"
     size = tuple(demo["image_size"])
     train_names = [f"{i:02d}" for i in demo["train_sequences"]]
     test_name = f"{demo['test_sequence']:02d}"
-    timings = {}
+    timings: dict[str, float] = {}
+    with _stage(timings, "render_s", 1, f"rendering the synthetic world: {len(train_names)} training sequences x "
+                f"{frames} frames and test sequence {test_name} of {test_frames} frames, at {size[0]}x{size[1]}"):
+        _render(demo, world, test_world, frames, test_frames, progress)
+    with _stage(timings, "match_s", 2, f"matching consecutive frames ({demo['matcher']})"):
+        _match(demo, (world, train_names), (test_world, [test_name]), progress=progress)
+    steps = max(4, int(round(train_minutes * 60.0 / demo["seconds_per_step"])))
+    with _stage(timings, "train_s", 3, f"training a small model: {steps} steps, about {train_minutes:g} minutes "
+                f"here (phase 1, then phase 2 with the F2F rotation loss)"):
+        train_small(world, checkpoint, train_names, demo["train_config"],
+                    overrides=list(demo["train_overrides"]) + list(train_overrides),
+                    image_size=size, steps=steps, epochs=4, progress=progress)
+    with _stage(timings, "odometry_s", 4, f"odometry of test sequence {test_name}: pose_net and raumvo"):
+        sequence, models, reports = _odometry(test_world, test_name, checkpoint, out / "trajectories", progress)
+    with _stage(timings, "score_s", 5, "scoring (KITTI metrics with 7-DoF alignment, depth against the exact "
+                "depth), tables and plots"):
+        written = _score(out, sequence, models, reports)
+    metrics = {label: report.sequences[test_name].metrics for label, report in reports.items()}
+    depth = {label: report.sequences[test_name].depth for label, report in reports.items()}
+    atomic_write_json(out / "metrics.json", {"sequence": test_name, "length_m": written["length_m"],
+                                             "metrics": metrics, "depth": depth,
+                                             "depth_strip": {"path": written["depth strip"],
+                                                             "frame": written["strip_frame"]},
+                                             "timings_s": timings}, sort_keys=False)
+    paths = {"world (KITTI layout)": str(world), "test world": str(test_world),
+             "match caches": f"{cache_folder(world)}, {cache_folder(test_world)}", "checkpoint": str(checkpoint),
+             "trajectories": str(out / "trajectories"), "table": written["table"],
+             "metrics": str(out / "metrics.json"), "trajectory plot": written["trajectory plot"],
+             "depth strip": written["depth strip"]}
+    return {"paths": paths, "metrics": metrics, "depth": depth, "table": written["text"], "timings": timings}
 
-    t0 = _stage(1, f"rendering the synthetic world: {len(train_names)} training sequences x {frames} frames and "
-                   f"test sequence {test_name} of {test_frames} frames, at {size[0]}x{size[1]}")
+
+def _render(demo: dict, world: pathlib.Path, test_world: pathlib.Path, frames: int, test_frames: int,
+            progress: bool) -> None:
+    """Stage 1: the training world (``demo["train_sequences"]``) and the test world (its one sequence)."""
+    from raumvo_jax.data import prepare_world
+
+    size = tuple(demo["image_size"])
     prepare_world(world, demo["train_sequences"], [], frames, size, demo["seed"], progress=progress)
     prepare_world(test_world, [], [demo["test_sequence"]], test_frames, size, demo["seed"], progress=progress)
-    timings["render_s"] = time.perf_counter() - t0
 
-    t0 = _stage(2, f"matching consecutive frames ({demo['matcher']})")
-    match_world(world, train_names, size, demo["matcher"], progress=progress)
-    match_world(test_world, [test_name], size, demo["matcher"], progress=progress)
-    timings["match_s"] = time.perf_counter() - t0
 
-    steps = max(4, int(round(train_minutes * 60.0 / demo["seconds_per_step"])))
-    t0 = _stage(3, f"training a small model: {steps} steps, about {train_minutes:g} minutes here "
-                   f"(phase 1, then phase 2 with the F2F rotation loss)")
-    train_small(world, checkpoint, train_names, demo["train_config"],
-                overrides=list(demo["train_overrides"]) + list(train_overrides),
-                image_size=size, steps=steps, epochs=4, progress=progress)
-    timings["train_s"] = time.perf_counter() - t0
+def _match(demo: dict, *worlds, progress: bool) -> None:
+    """Stage 2: the match caches ``ROOT/matches/NN.npz`` of each ``(root, names)``."""
+    from raumvo_jax.features import match_world
 
-    t0 = _stage(4, f"odometry of test sequence {test_name}: pose_net and raumvo")
-    from raumvo_jax.features import load_match_cache
+    for root, names in worlds:
+        match_world(root, names, tuple(demo["image_size"]), demo["matcher"], progress=progress)
+
+
+def _odometry(test_world: pathlib.Path, test_name: str, checkpoint: pathlib.Path, trajectories: pathlib.Path,
+              progress: bool):
+    """Stage 4: each of :data:`RUNS` on the test sequence (odometry, KITTI metrics, depth errors),
+    trajectories written to ``trajectories/MODE``; returns (sequence, {label: model}, {label: Report})."""
+    from raumvo_jax import evaluation, odometry
+    from raumvo_jax.features import cache_folder
     from raumvo_jax.train import load_model
 
-    sequence = data.open_kitti_sequence(str(test_world), test_name)
-    cache = load_match_cache(test_world / "matches" / f"{test_name}.npz")
-    results, models = {}, {}
-    for label, which, mode in (("Simple-Mono-VO (pose_net)", "simple_mono_vo", "pose_net"), ("RAUM-VO (raumvo)", "raumvo", "raumvo")):
+    sequence = evaluation.open_sequences(test_world, [test_name])[0]
+    caches = evaluation.load_match_caches([sequence], cache_folder(test_world))
+    models, reports = {}, {}
+    for label, which, mode in RUNS:
         models[label] = load_model(str(checkpoint), which)
-        odo_settings = odometry.OdometrySettings(mode=mode, max_matches=256)
-        res = odometry.run_sequence(sequence, models[label], odo_settings, match_cache=cache, progress=progress)
-        odometry.save_result(trajectories / mode, res, timestamps=sequence.times)
-        results[label] = res
-    timings["odometry_s"] = time.perf_counter() - t0
+        settings = evaluation.EvaluationSettings(odometry=odometry.OdometrySettings(mode=mode, max_matches=256))
+        reports[label] = evaluation.evaluate_checkpoint(models[label], [sequence], settings, matches=caches,
+                                                        progress=progress)
+        reports[label].save(trajectories / mode)
+    return sequence, models, reports
 
-    t0 = _stage(5, "scoring (KITTI metrics with 7-DoF alignment, depth against the exact depth), tables and plots")
-    gt = sequence.poses
-    metrics, aligned, sections = {}, {}, []
-    for label, res in results.items():
-        detail = rv_eval.evaluate_sequence_detailed(gt, res.T_w_cam, align="7dof")
-        metrics[label] = detail.metrics
-        aligned[label] = detail.T_w_pred
-        reference = detail.T_w_gt
-        sections.append(f"### {label}\n\n" + rv_eval.format_table(
-            rv_eval.evaluate({test_name: gt}, {test_name: res.T_w_cam}, align="7dof"), "markdown", method=label))
-    depth = {label: sequence_depth_scores(model, sequence) for label, model in models.items()}
+
+def _score(out: pathlib.Path, sequence, models: dict, reports: dict) -> dict:
+    """Stage 5: ``table.md`` (KITTI table per run, depth table), ``trajectories.png``, ``depth_strip.png``."""
+    from raumvo_jax import eval as rv_eval
+
+    name = sequence.name
+    sections = [f"### {label}\n\n" + rv_eval.format_table(report.kitti(), "markdown", method=label)
+                for label, report in reports.items()]
     strip_frame = sequence.num_frames // 2
     strip_path = write_depth_strip(out / "depth_strip.png", models["RAUM-VO (raumvo)"], sequence, strip_frame)
-    raumvo = results["RAUM-VO (raumvo)"].summary()
-    length = float(rv_eval.path_distances(gt)[-1])
+    raumvo = reports["RAUM-VO (raumvo)"].sequences[name].result.summary()
+    length = float(rv_eval.path_distances(sequence.poses)[-1])
     note = (f"F2F replaced the network's rotation on {raumvo['pairs'] - raumvo['f2f_failed']} of {raumvo['pairs']} "
             f"pairs (the rest fell back to the pose network). The test sequence drives {length:.0f} m: t_err and "
             f"r_err are the means over its 100 m segments ('-' on a sequence shorter than 100 m).")
+    depth_rows = {f"{name} {label.split(' (')[0]}": report.sequences[name].depth for label, report in reports.items()}
     depth_section = ("### Depth (both checkpoints, against the world's exact depth; 0.001-80 m, no crop)\n\n"
-                     + rv_eval.format_depth_table({f"{test_name} {label.split(' (')[0]}": scores
-                                                   for label, scores in depth.items()})
+                     + rv_eval.format_depth_table(depth_rows)
                      + f"\nStrip (input, RAUM-VO's disparity scaled by its median ratio, ground-truth disparity; one "
                        f"colour scale, black = sky): frame {strip_frame}, {strip_path.name}.\n")
-    table = (f"## raumvo demo: synthetic sequence {test_name}\n\n" + "\n".join(sections) + "\n" + note + "\n\n"
-             + depth_section)
-    table_path = out / "table.md"
-    atomic_write_text(table_path, table)
-    metrics_path = out / "metrics.json"
-    plot_path = rv_eval.plot_trajectories(reference, aligned, out / "trajectories.png",
-                                          title=f"synthetic sequence {test_name} (7-DoF aligned)")
-    timings["score_s"] = time.perf_counter() - t0
-    atomic_write_json(metrics_path, {"sequence": test_name, "length_m": length, "metrics": metrics, "depth": depth,
-                                     "depth_strip": {"path": str(strip_path), "frame": strip_frame},
-                                     "timings_s": timings}, sort_keys=False)
-    paths = {"world (KITTI layout)": str(world), "test world": str(test_world),
-             "match caches": f"{world / 'matches'}, {test_world / 'matches'}", "checkpoint": str(checkpoint),
-             "trajectories": str(trajectories), "table": str(table_path), "metrics": str(metrics_path),
-             "trajectory plot": str(plot_path), "depth strip": str(strip_path)}
-    return {"paths": paths, "metrics": metrics, "depth": depth, "table": table, "timings": timings}
+    text = f"## raumvo demo: synthetic sequence {name}\n\n" + "\n".join(sections) + "\n" + note + "\n\n" + depth_section
+    atomic_write_text(out / "table.md", text)
+    evaluations = {label: report.sequences[name].evaluation for label, report in reports.items()}
+    reference = evaluations["RAUM-VO (raumvo)"].T_w_gt
+    plot = rv_eval.plot_trajectories(reference, {label: e.T_w_pred for label, e in evaluations.items()},
+                                     out / "trajectories.png", title=f"synthetic sequence {name} (7-DoF aligned)")
+    return {"text": text, "table": str(out / "table.md"), "trajectory plot": str(plot),
+            "depth strip": str(strip_path), "strip_frame": strip_frame, "length_m": length}
 
 
 def depth_strip(image, predicted, ground_truth, *, min_depth: float = 1e-3, max_depth: float = 80.0) -> np.ndarray:
@@ -259,38 +285,3 @@ def _use_compilation_cache(path: pathlib.Path) -> None:
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
-def train_small(root, workdir, train_names, config, *, overrides=(), image_size=None, steps: int | None = None,
-                epochs: int = 4, progress: bool = True) -> dict:
-    """A short two-phase run of ``raumvo_jax.train.train`` on ``root``'s ``train_names``.
-
-    config: a packaged config name (``"cpu_small"``) or a config file
-    (:func:`raumvo_jax.configs.load`); overrides: ``key=value`` strings (typed as
-    ``--config.key=value``); image_size: (W, H) network input (default: the config's). ``steps``: total
-    optimiser steps, split evenly over ``epochs`` epochs, the first half phase 1 and the rest
-    phase 2 (default: the config's own epochs). Each epoch ends with odometry on the training
-    sequences, which picks the ``simple_mono_vo`` and ``raumvo`` checkpoints. A finished run
-    with the same config in ``workdir`` is reused as it is (``train`` resumes).
-    """
-    from raumvo_jax import configs
-    from raumvo_jax._epoch_eval import train_evaluated
-
-    config = configs.load(config, list(overrides))
-    config.data.train_sequences = list(train_names)
-    config.data.test_sequences = []
-    # The config's per-epoch odometry may name sequences of its own world (cpu_small: 00-02):
-    # keep those this world trains on, else evaluate on all of them.
-    chosen = [n for n in (config.eval.sequences or []) if n in config.data.train_sequences]
-    config.eval.sequences = chosen or None
-    if image_size is not None:
-        config.data.image_size = [int(image_size[0]), int(image_size[1])]
-    if steps is not None:
-        if epochs < 2:
-            raise ValueError(f"train_small: 'epochs' must be >= 2 (one per phase), got {epochs}")
-        per_epoch = max(1, -(-int(steps) // int(epochs)))
-        config.train.update(samples_per_epoch=per_epoch * config.train.batch_size,
-                            max_epochs=int(epochs), phase2_mode="epoch", phase2_epoch=int(epochs) // 2)
-    return train_evaluated(config, str(root), str(workdir), progress=progress)
-
-

@@ -1,9 +1,11 @@
 """The layering of docs/DEVELOPING.md: import-linter's contracts of pyproject.toml on the package,
-and a scan of experiments/ and benchmarks/, which may depend on the package only."""
+and a scan of experiments/, benchmarks/ and notebooks/, which may depend on the package's public
+modules only (not a private ``raumvo_jax._x`` / ``raumvo_jax.pkg._x``, not the demo or the commands)."""
 
 from __future__ import annotations
 
 import ast
+import json
 import os
 import pathlib
 import shutil
@@ -15,10 +17,8 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[1]
 LINT = shutil.which("lint-imports") or os.path.join(os.path.dirname(sys.executable), "lint-imports")
 
-# Imports that break the rule today because another part of issue 14 moves them; each names why.
+# Imports that break the rule today; each names why.
 KNOWN = {
-    # helper cfg: train_small's training-config part is cfg's; it stays in demo until then
-    ("experiments/_common.py", "raumvo_jax.demo"),
     # --loop-reference times the tests' independent float64 transcription of the KITTI protocol
     # against the package: it stays in tests/ (in the package it would not be independent)
     ("benchmarks/bench_eval.py", "eval_synthetic"),
@@ -51,9 +51,18 @@ def test_a_broken_contract_is_reported(tmp_path):
     assert result.returncode != 0 and "raumvo_jax.train" in result.stdout and "1 broken" in result.stdout
 
 
+def _code(path: pathlib.Path) -> str:
+    """A script's source, or a notebook's code cells (IPython's ``%`` / ``!`` lines left out)."""
+    if path.suffix != ".ipynb":
+        return path.read_text()
+    cells = json.loads(path.read_text())["cells"]
+    lines = [line for c in cells if c["cell_type"] == "code" for line in "".join(c["source"]).splitlines()]
+    return "\n".join(line for line in lines if not line.lstrip().startswith(("%", "!")))
+
+
 def _imports(path: pathlib.Path) -> list[list[str]]:
     """Per import statement of ``path``, the names it may bring in (``from a import b``: a, a.b)."""
-    tree = ast.parse(path.read_text(), filename=str(path))
+    tree = ast.parse(_code(path), filename=str(path))
     out = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -61,6 +70,12 @@ def _imports(path: pathlib.Path) -> list[list[str]]:
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             out.append([node.module] + [f"{node.module}.{alias.name}" for alias in node.names])
     return out
+
+
+def _private(name: str) -> bool:
+    """``raumvo_jax._x`` or ``raumvo_jax.pkg._x`` (dunders such as ``__version__`` are public)."""
+    parts = name.split(".")
+    return parts[0] == "raumvo_jax" and any(p.startswith("_") and not p.startswith("__") for p in parts[1:])
 
 
 def _violations(folder: str) -> list[str]:
@@ -73,26 +88,35 @@ def _violations(folder: str) -> list[str]:
         return name == module or name.startswith(module + ".")
 
     bad = []
-    for path in sorted(root.rglob("*.py")):
+    for path in sorted([*root.rglob("*.py"), *root.rglob("*.ipynb")]):
         rel = path.relative_to(REPO).as_posix()
         for names in _imports(path):
-            wrong = [n for n in names if n.split(".")[0] in local or any(within(n, a) for a in APPLICATION)]
+            wrong = [n for n in names if n.split(".")[0] in local or any(within(n, a) for a in APPLICATION)
+                     or _private(n)]
             if wrong and not any(rel == k and within(wrong[0], m) for k, m in KNOWN):
                 bad.append(f"{rel}: imports {wrong[0]}")
     return bad
 
 
-@pytest.mark.parametrize("folder", ["experiments", "benchmarks"])
-def test_scripts_depend_on_the_package_only(folder):
+@pytest.mark.parametrize("folder", ["experiments", "benchmarks", "notebooks"])
+def test_scripts_depend_on_the_public_package_only(folder):
     assert _violations(folder) == []
 
 
 def test_the_script_scan_can_fail(tmp_path, monkeypatch):
     (tmp_path / "experiments").mkdir()
-    (tmp_path / "experiments" / "x.py").write_text("from raumvo_jax.demo import run_demo\nimport test_layers\n")
+    (tmp_path / "experiments" / "x.py").write_text(
+        "from raumvo_jax.demo import run_demo\nimport test_layers\nfrom raumvo_jax._atomic import atomic_path\n"
+        "from raumvo_jax.odometry._driver import run_odometry\nfrom raumvo_jax import __version__, evaluation\n")
+    (tmp_path / "notebooks").mkdir()
+    cell = {"cell_type": "code", "source": ["%matplotlib inline\n", "from raumvo_jax.evaluation import _training\n"]}
+    (tmp_path / "notebooks" / "n.ipynb").write_text(json.dumps({"cells": [cell]}))
     for d in ("tests", "benchmarks"):
         (tmp_path / d).mkdir()
     (tmp_path / "tests" / "test_layers.py").write_text("")
     monkeypatch.setattr(sys.modules[__name__], "REPO", tmp_path)
-    assert sorted(_violations("experiments")) == ["experiments/x.py: imports raumvo_jax.demo",
+    assert sorted(_violations("experiments")) == ["experiments/x.py: imports raumvo_jax._atomic",
+                                                  "experiments/x.py: imports raumvo_jax.demo",
+                                                  "experiments/x.py: imports raumvo_jax.odometry._driver",
                                                   "experiments/x.py: imports test_layers"]
+    assert _violations("notebooks") == ["notebooks/n.ipynb: imports raumvo_jax.evaluation._training"]

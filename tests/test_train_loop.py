@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from raumvo_jax import configs
-from raumvo_jax._epoch_eval import train_evaluated
 from raumvo_jax.configs import apply_overrides
+from raumvo_jax.evaluation import train_evaluated
 from raumvo_jax.train import load_model
 from raumvo_jax.train.checkpoint import restore_checkpoint
 from raumvo_jax.train.loop import TrainingError, train
@@ -340,8 +340,8 @@ def test_epoch_evaluation_is_the_odometry_of_the_cli_with_the_runs_settings(full
     from raumvo_jax import odometry
     from raumvo_jax.data import open_kitti_sequence
     from raumvo_jax.eval import evaluate_sequence
+    from raumvo_jax.evaluation import make_epoch_evaluator, odometry_settings
     from raumvo_jax.features import build_match_cache, get_matcher, load_match_cache
-    from raumvo_jax._epoch_eval import make_epoch_evaluator, odometry_settings
 
     workdir, _ = full_run
     model = load_model(workdir, "raumvo")
@@ -393,7 +393,7 @@ def test_epoch_evaluation_is_the_odometry_of_the_cli_with_the_runs_settings(full
 
 
 def test_depth_frames_spread_evenly_and_means_skip_sequences_without_depth():
-    from raumvo_jax._epoch_eval import depth_frame_indices, mean_depth_scores
+    from raumvo_jax.evaluation import depth_frame_indices, mean_depth_scores
 
     assert depth_frame_indices(120, 16).tolist() == [round(k * 119 / 15) for k in range(16)]
     assert depth_frame_indices(120, 16)[[0, -1]].tolist() == [0, 119]

@@ -7,7 +7,7 @@ The API other stages call (stable; see ``docs/INTERFACES.md``, section Evaluatio
   :func:`trajectory_from_motions`, :func:`motions_from_trajectory`
 - alignment: :data:`ALIGNMENTS`, :func:`align_trajectory`, :func:`umeyama`
 - metrics: :func:`evaluate_sequence`, :func:`evaluate_sequence_detailed`, :func:`evaluate`
-  (the ``metrics.json`` dict)
+  (the ``metrics.json`` dict), :func:`summarize_metrics` (that dict of per-sequence metrics)
 - depth: :func:`depth_errors` (Eigen et al.'s seven errors, Monodepth2's protocol), :func:`crop_mask`,
   :func:`resize_depth`, :func:`predict_depths`, :func:`sequence_depth_errors`,
   :func:`evaluate_depth_sequence`, :func:`disparity_image`, :func:`format_depth_table`
@@ -42,6 +42,7 @@ from raumvo_jax.eval.kitti_metrics import (
     evaluate_sequence,
     evaluate_sequence_detailed,
     path_distances,
+    summarize_metrics,
 )
 from raumvo_jax.eval.plots import plot_rotation_errors, plot_segment_errors, plot_trajectories
 from raumvo_jax.eval.tables import comparison_csv, comparison_markdown, format_table, rows_from_evaluation, write_tables
@@ -83,6 +84,7 @@ __all__ = [
     "SequenceEvaluation",
     "average_metrics",
     "evaluate",
+    "summarize_metrics",
     "evaluate_sequence",
     "evaluate_sequence_detailed",
     "path_distances",

@@ -83,6 +83,7 @@ __all__ = [
     "SEGMENT_STEP",
     "TRAIN_SEQUENCES",
     "METRIC_KEYS",
+    "summarize_metrics",
     "SequenceEvaluation",
     "path_distances",
     "evaluate_sequence",
@@ -335,12 +336,20 @@ def evaluate(gt: Mapping, pred: Mapping, align: str = "7dof", *, frames: Mapping
     missing = [name for name in pred if name not in gt]
     if missing:
         raise ValueError(f"evaluate: no ground truth for sequence(s) {', '.join(map(str, missing))}")
-    names = sorted(pred)
     sequences = {}
-    for name in names:
+    for name in sorted(pred):
         sequences[name] = evaluate_sequence(
             gt[name], pred[name], align, frames=None if frames is None else frames.get(name)
         )
+    return summarize_metrics(sequences, align)
+
+
+def summarize_metrics(sequences: Mapping[str, dict], align: str = "7dof") -> dict:
+    """The ``metrics.json`` dict of per-sequence metrics ``{name: evaluate_sequence dict}``:
+    the sequences in name order, ``train_avg`` (00-08 among them, None when none) and
+    ``total_avg`` (all), plain means as :func:`average_metrics`."""
+    names = sorted(sequences)
+    sequences = {name: sequences[name] for name in names}
     return {
         "align": align,
         "sequences": sequences,

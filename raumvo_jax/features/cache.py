@@ -7,7 +7,9 @@ Public API (stable; the data loader and the odometry read it):
   of ``ROOT/sequences/NN/image_2`` with every frame resized to ``image_size``
   (W, H) and writes ``out_dir/NN.npz`` (default ``ROOT/matches/NN.npz``).
 - ``load_match_cache(path, expect=None) -> MatchCache``.
-- ``default_cache_path(root, sequence) -> Path``.
+- ``default_cache_path(root, sequence, folder=None) -> Path`` and ``cache_folder(root, folder=None)``:
+  the one rule for where a cache lives, ``ROOT/matches/NN.npz`` (``FOLDER/NN.npz`` when a
+  folder of caches is named: ``--matches``, ``data.matches``, ``out_dir``).
 
 File format (one compressed ``.npz`` per sequence, no pickles): ``keypoints_a``
 (P, N, 2) float32, ``keypoints_b`` (P, N, 2) float32, ``confidence`` (P, N)
@@ -40,15 +42,21 @@ from raumvo_jax._atomic import atomic_path
 from raumvo_jax.features._api import Features, Matcher
 from raumvo_jax.features._types import Matches
 
-__all__ = ["MatchCache", "build_match_cache", "load_match_cache", "default_cache_path", "FORMAT_VERSION"]
+__all__ = ["MatchCache", "build_match_cache", "load_match_cache", "default_cache_path", "cache_folder",
+           "FORMAT_VERSION"]
 
 FORMAT_VERSION = 1
 _ARRAYS = ("keypoints_a", "keypoints_b", "confidence", "counts")
 
 
-def default_cache_path(root, sequence: str) -> pathlib.Path:
-    """``ROOT/matches/NN.npz``, where training and odometry look first."""
-    return pathlib.Path(root) / "matches" / f"{sequence}.npz"
+def cache_folder(root, folder=None) -> pathlib.Path:
+    """The folder of a data root's match caches: ``folder`` when given, else ``ROOT/matches``."""
+    return pathlib.Path(folder) if folder is not None else pathlib.Path(root) / "matches"
+
+
+def default_cache_path(root, sequence: str, folder=None) -> pathlib.Path:
+    """``ROOT/matches/NN.npz`` (``FOLDER/NN.npz`` with ``folder``), where training and odometry look."""
+    return cache_folder(root, folder) / f"{sequence}.npz"
 
 
 class MatchCache:
@@ -262,8 +270,8 @@ def build_match_cache(root, sequence: str, matcher: Matcher, *, image_size=(640,
     if num_pairs < 1:
         raise ValueError(f"sequence {sequence}: {num_frames} frames give no pair at stride {stride}")
     identity = _identity(sequence, matcher.settings, image_size, stride, num_frames)
-    out_dir = pathlib.Path(out_dir) if out_dir is not None else pathlib.Path(root) / "matches"
-    final = out_dir / f"{sequence}.npz"
+    out_dir = cache_folder(root, out_dir)
+    final = default_cache_path(root, sequence, out_dir)
     # before any work: outputs in the way are OS errors on the output's own path (not a
     # temporary .partial name, not "match cache not found" for a folder called NN.npz)
     if out_dir.exists() and not out_dir.is_dir():

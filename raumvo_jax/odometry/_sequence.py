@@ -68,7 +68,7 @@ def _check_cache(sequence, match_cache, frame_stride: int) -> None:
 
 def run_sequence(sequence, model, settings: OdometrySettings = OdometrySettings(), *, match_cache=None,
                  matcher=None, frame_stride: int = 1, progress: bool = True, data_root: str | None = None,
-                 estimators=None) -> OdometryResult:
+                 estimators=None, frames=None) -> OdometryResult:
     """Odometry of a ``raumvo_jax.data`` ``Sequence`` with a loaded ``Model``.
 
     model: ``raumvo_jax.train.load_model(...)`` (``.image_size``, ``.predict_pose``,
@@ -77,7 +77,10 @@ def run_sequence(sequence, model, settings: OdometrySettings = OdometrySettings(
     ``(k, k + frame_stride)`` in original frame numbers, rescaled from the cache's image size)
     or, without one, from ``matcher`` (a name or a ``Matcher``; matched at the network size).
     ``frame_stride``: the stride the sequence was opened with. ``estimators``: as
-    :func:`run_odometry`. Bad input: one-line ``ValueError`` before any work.
+    :func:`run_odometry`. ``frames``: (N, H, W, 3) uint8 frames of the sequence already at
+    ``model.image_size`` (as :func:`network_frame` makes them; a caller that evaluates the same
+    frames repeatedly keeps them), else read and resized here. Bad input: one-line
+    ``ValueError`` before any work.
     """
     check_sequence_for_odometry(sequence)
     mode = settings.mode
@@ -90,14 +93,16 @@ def run_sequence(sequence, model, settings: OdometrySettings = OdometrySettings(
 
     K_net = np.asarray(camera.resize_intrinsics(np.asarray(sequence.K, np.float64), tuple(sequence.image_size), size))
 
-    frames: dict[int, np.ndarray] = {}
+    kept: dict[int, np.ndarray] = {}
 
     def frame(i: int) -> np.ndarray:
-        if i not in frames:
-            if len(frames) > 4 * settings.batch_size + 2:
-                frames.pop(next(iter(frames)))
-            frames[i] = network_frame(sequence.image(i), size)
-        return frames[i]
+        if frames is not None:
+            return frames[i].astype(np.float32) / np.float32(255.0)
+        if i not in kept:
+            if len(kept) > 4 * settings.batch_size + 2:
+                kept.pop(next(iter(kept)))
+            kept[i] = network_frame(sequence.image(i), size)
+        return kept[i]
 
     pair_matches, match_size = None, None
     if mode in MODES_NEEDING_MATCHES:
