@@ -66,7 +66,7 @@ def synthetic_quality(matchers, num_frames: int) -> dict:
     import tempfile
 
     from raumvo_jax.data import open_kitti_sequence, synthesize
-    from raumvo_jax.features import build_match_cache, load_match_cache
+    from raumvo_jax.features import build_match_cache, cache_folder, load_match_cache
 
     out = {}
     with tempfile.TemporaryDirectory() as root:
@@ -78,7 +78,7 @@ def synthetic_quality(matchers, num_frames: int) -> dict:
               "all consecutive pairs through the match cache")
         for name, m in matchers.items():
             t = time.perf_counter()
-            folder = pathlib.Path(root) / "matches" / name.replace("+", "_")  # one cache folder per matcher
+            folder = cache_folder(root) / name.replace("+", "_")  # one cache folder per matcher
             cache = load_match_cache(build_match_cache(root, "00", m, image_size=(640, 192), out_dir=folder,
                                                        progress=False))
             cache_s = time.perf_counter() - t

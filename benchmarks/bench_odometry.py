@@ -56,9 +56,9 @@ def main(argv=None) -> dict:
     prepare_world(world, [], [9], args.frames, size, seed=0, progress=True)
     match_world(world, ["09"], size, args.matcher, progress=True)
     seq = data.open_kitti_sequence(str(world), "09")
-    from raumvo_jax.features import load_match_cache
+    from raumvo_jax.features import default_cache_path, load_match_cache
 
-    cache = load_match_cache(world / "matches" / "09.npz")
+    cache = load_match_cache(default_cache_path(world, "09"))
     model = _model(args.checkpoint, size)
     frames = [odometry.network_frame(seq.image(i), size) for i in range(seq.num_frames)]
     K = np.asarray(__import__("raumvo_jax.geometry", fromlist=["camera"]).camera.resize_intrinsics(

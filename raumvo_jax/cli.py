@@ -36,10 +36,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def _cache_folder(root, folder):
+    """``raumvo match``'s output folder: ``--out``, else ``ROOT/matches`` (the match cache's rule)."""
+    from raumvo_jax.features.cache import cache_folder
+
+    return cache_folder(root, folder)
+
+
 # name -> the output paths of a parsed command line (what the command creates or writes into)
 OUTPUTS = {
     "synth": lambda a: [a.out],
-    "match": lambda a: [a.out if a.out is not None else os.path.join(a.data, "matches")],
+    "match": lambda a: [os.fspath(_cache_folder(a.data, a.out))],
     "train": lambda a: [a.workdir],
     "odometry": lambda a: [a.out],
     "evaluate": lambda a: [a.out],

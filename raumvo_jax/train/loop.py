@@ -9,7 +9,7 @@ Per epoch (``train.samples_per_epoch`` triplets drawn with replacement), in name
 - :func:`adjust_learning_rate`: halve after ``optim.plateau_patience`` epochs without a
   lower mean loss (:func:`plateau_update`);
 - :func:`evaluate_epoch`: the caller's ``evaluate(model, phase) -> dict`` (odometry on the
-  training sequences; ``raumvo_jax._epoch_eval`` builds it), every ``eval.every`` epochs;
+  training sequences; ``raumvo_jax.evaluation`` builds it), every ``eval.every`` epochs;
 - :func:`save_best`: checkpoints ``latest`` always, the best of each phase as
   ``simple_mono_vo`` / ``raumvo``;
 - :func:`switch_phase`: ``train.phase2_mode`` "epoch" (at ``phase2_epoch``) or "plateau"
@@ -73,16 +73,17 @@ def open_training_data(data_config, eval_config, data_root, *, need_matches: boo
     except (DataError, FileNotFoundError) as exc:
         raise TrainingError(str(exc)) from None
     caches = None
-    folder = data_config.matches or os.path.join(root, "matches")
+    from raumvo_jax.features.cache import cache_folder, default_cache_path, load_match_cache
+
+    folder = os.fspath(cache_folder(root, data_config.matches))
     if need_matches or os.path.isdir(folder):
-        from raumvo_jax.features.cache import load_match_cache
 
         matcher = data_config.matcher
         expect = {"matcher": matcher} if matcher else None
         build = f"raumvo match --data {root} --seqs {{}}" + (f" --matcher {matcher}" if matcher else "")
         caches = []
         for seq in sequences:
-            path = os.path.join(folder, f"{seq.name}.npz")
+            path = os.fspath(default_cache_path(root, seq.name, folder))
             if not os.path.isfile(path):
                 if need_matches:
                     raise TrainingError(f"{path}: no match cache for sequence {seq.name} (the rotation loss needs "
