@@ -76,20 +76,24 @@ def evaluate_checkpoint(model, sequences, settings: EvaluationSettings = Evaluat
     at ``model.image_size`` kept by a caller that evaluates the same sequences repeatedly (the
     per-epoch evaluation); else each frame is read and resized as the training loader does.
     on_sequence(report): called with each :class:`SequenceReport` as soon as it is made (write
-    as you go). Bad input: one-line ``ValueError`` before the sequence's first frame.
+    as you go). Missing matches: one-line ``ValueError`` before any sequence runs; other bad
+    input (a cache of another stride, too short): before that sequence's first frame.
     """
     sequences = list(sequences)
     odo = settings.odometry
     caches = load_match_caches(sequences, matches) if (matches is not None and
                                                        odo.mode in odometry.MODES_NEEDING_MATCHES) else {}
+    per_sequence = {}  # every sequence's settings, checked before the first one runs
+    for seq in sequences:
+        per_sequence[seq.name] = odo
+        if odo.mode in odometry.MODES_NEEDING_MATCHES and seq.name not in caches and matcher is None:
+            if settings.missing_matches == "error":
+                raise ValueError(odometry.missing_matches_message(seq.name))
+            per_sequence[seq.name] = dataclasses.replace(odo, mode="pose_net")
     out = {}
     for seq in sequences:
-        seq_settings = odo
-        if (odo.mode in odometry.MODES_NEEDING_MATCHES and seq.name not in caches and matcher is None
-                and settings.missing_matches == "pose_net"):
-            seq_settings = dataclasses.replace(odo, mode="pose_net")
-        out[seq.name] = _evaluate_sequence(model, seq, settings, seq_settings, caches.get(seq.name), matcher,
-                                           None if frames is None else frames[seq.name], progress)
+        out[seq.name] = _evaluate_sequence(model, seq, settings, per_sequence[seq.name], caches.get(seq.name),
+                                           matcher, None if frames is None else frames[seq.name], progress)
         if on_sequence is not None:
             on_sequence(out[seq.name])
     return Report(settings=settings, sequences=out)
