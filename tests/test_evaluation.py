@@ -162,3 +162,17 @@ def test_load_match_caches_follows_the_rule_and_skips_missing(world):
     short = evaluation.first_frames(sequences[0], 3)
     assert short.num_frames == 3 and np.array_equal(short.poses, sequences[0].poses[:3])
     assert evaluation.first_frames(sequences[0], None) is sequences[0]
+
+
+@pytest.mark.slow
+def test_the_epoch_evaluator_scores_depth_also_where_a_sequence_has_no_poses(world, model):
+    config = model.config
+    posed, other = evaluation.open_sequences(world, ["00", "01"])
+    unposed = dataclasses.replace(other, poses=None)
+    got = evaluation.make_epoch_evaluator(config, [posed, unposed], None)(model, 1)
+    assert list(got["sequences"]) == ["00"] and got["f2f_success"] is None and "network" not in got
+    assert list(got["depth"]["sequences"]) == ["00", "01"]  # the evaluation sequences' order
+    short = evaluation.first_frames(unposed, config.eval.max_frames)
+    picked = evaluation.depth_frame_indices(short.num_frames, config.eval.depth_frames)
+    expected = evaluation.sequence_depth_scores(model, short, picked, batch_size=config.eval.batch_size)
+    assert got["depth"]["sequences"]["01"] == expected
