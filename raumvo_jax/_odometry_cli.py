@@ -18,6 +18,7 @@ import os
 
 from raumvo_jax import odometry
 from raumvo_jax._errors import UserError
+from raumvo_jax._paths import check_outputs, sequence_names
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -70,7 +71,7 @@ def _open_sources(args):
         return [seq], {seq.name: os.fspath(cache)}
     if args.intrinsics is not None:
         raise UserError("--intrinsics belongs to --images; --data reads calib.txt")
-    sequences = evaluation.open_sequences(args.data, args.seqs or ["09", "10"], stride=args.stride)
+    sequences = evaluation.open_sequences(args.data, sequence_names(args.seqs or ["09", "10"]), stride=args.stride)
     return sequences, {s.name: os.fspath(default_cache_path(args.data, s.name, args.matches)) for s in sequences}
 
 
@@ -83,10 +84,12 @@ def run(args) -> int:
     if args.stride < 1:
         raise UserError(f"--stride must be >= 1, got {args.stride}")
     odometry.check_estimators(settings)
+    check_outputs({"--out": args.out}, {"--data": args.data, "--images": args.images, "--matches": args.matches,
+                                        "--checkpoint": args.checkpoint})
     sequences, paths = _open_sources(args)  # every sequence checked before the model is loaded
     caches = {}
     if args.mode in odometry.MODES_NEEDING_MATCHES:
-        caches = evaluation.load_match_caches(sequences, paths)
+        caches = evaluation.load_match_caches(sequences, paths)  # a stale cache is refused
         for seq in sequences:
             if seq.name not in caches and args.matcher is None:
                 raise UserError(odometry.missing_matches_message(seq.name, args.data)

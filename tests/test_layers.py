@@ -81,7 +81,9 @@ def _private(name: str) -> bool:
 def _violations(folder: str) -> list[str]:
     root = REPO / folder
     own = {p.stem for p in root.glob("*.py")}
-    local = {p.stem for d in ("tests", "experiments", "benchmarks") for p in (REPO / d).glob("*.py")} - own
+    # a notebook may show an experiment's measurements through its functions (04_real_kitti)
+    shown = {p.stem for p in (REPO / "experiments").glob("*.py")} if folder == "notebooks" else set()
+    local = {p.stem for d in ("tests", "experiments", "benchmarks") for p in (REPO / d).glob("*.py")} - own - shown
     local |= {"tests", "experiments", "benchmarks", "notebooks"}
 
     def within(name, module):

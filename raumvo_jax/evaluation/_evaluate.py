@@ -36,16 +36,19 @@ def load_match_caches(sequences, matches) -> dict:
     """``{name: MatchCache}`` of the sequences whose cache exists (the others are left out).
 
     matches: a folder of caches ``NN.npz`` (``raumvo_jax.features.cache_folder(ROOT)`` is
-    ``ROOT/matches``, where ``raumvo match`` writes), or ``{name: MatchCache or path}``.
+    ``ROOT/matches``, where ``raumvo match`` writes), or ``{name: MatchCache or path}``. A cache
+    read here is checked against its sequence (``load_match_cache(path, sequence=...)``: a stale
+    one, made from other images, is refused).
     """
     from raumvo_jax.features import MatchCache, default_cache_path, load_match_cache
 
+    by_name = {s.name: s for s in sequences}
     if isinstance(matches, Mapping):
-        where = {s.name: matches[s.name] for s in sequences if s.name in matches}
+        where = {name: matches[name] for name in by_name if name in matches}
     else:
-        where = {s.name: default_cache_path(None, s.name, matches) for s in sequences}
-    return {name: m if isinstance(m, MatchCache) else load_match_cache(m) for name, m in where.items()
-            if isinstance(m, MatchCache) or os.path.exists(m)}
+        where = {name: default_cache_path(None, name, matches) for name in by_name}
+    return {name: m if isinstance(m, MatchCache) else load_match_cache(m, sequence=by_name[name])
+            for name, m in where.items() if isinstance(m, MatchCache) or os.path.exists(m)}
 
 
 def first_frames(sequence, count: int | None):
