@@ -201,7 +201,7 @@ def chained_scores(rotations, T_rel_gt, poses) -> tuple[dict, np.ndarray]:
 # ----------------------------------------------------------------------------- cached stages
 def cached(path: pathlib.Path, key: dict, compute, fresh: bool):
     """``compute()``'s JSON result, stored at ``path`` with ``key``; reused while the key matches."""
-    from raumvo_jax._atomic import atomic_write_text
+    from raumvo_jax.outputs import atomic_write_text
 
     if path.is_file() and not fresh:
         stored = json.loads(path.read_text())
@@ -244,7 +244,7 @@ def odometry_runs(seq, run: str, cache) -> dict:
     """``pose_net`` of the best phase-1 and phase-2 checkpoints and ``raumvo`` (phase 2, F2F's
     rotation from ``cache``), with the run's own odometry settings (``raumvo odometry``'s)."""
     from raumvo_jax import odometry
-    from raumvo_jax._epoch_eval import odometry_settings
+    from raumvo_jax.evaluation import odometry_settings
     from raumvo_jax.eval import evaluate_sequence
     from raumvo_jax.f2f.synthetic import rotation_error_deg
     from raumvo_jax.geometry import se3
@@ -551,7 +551,7 @@ def plot_trajectories(path: pathlib.Path, poses, curves: dict) -> str:
 def _save(fig, path: pathlib.Path) -> str:
     import matplotlib.pyplot as plt
 
-    from raumvo_jax._atomic import atomic_path
+    from raumvo_jax.outputs import atomic_path
 
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=110)
@@ -595,7 +595,7 @@ def read_cached(path: pathlib.Path):
 
 def write_report(args, config: dict, seq, rotation, odometry, depth) -> list[str]:
     """The markdown table, plots and JSON of the stages that have results."""
-    from raumvo_jax._atomic import atomic_write_json, atomic_write_text
+    from raumvo_jax.outputs import atomic_write_json, atomic_write_text
 
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -669,7 +669,7 @@ def main(argv=None, config=CONFIG) -> dict:
 def write_png(path: pathlib.Path, rgb) -> str:
     import cv2
 
-    from raumvo_jax._atomic import atomic_path
+    from raumvo_jax.outputs import atomic_path
 
     with atomic_path(path, suffix=".png") as tmp:
         if not cv2.imwrite(tmp, np.ascontiguousarray(np.asarray(rgb)[..., ::-1])):

@@ -7,7 +7,7 @@ The API other stages call (stable; see ``docs/INTERFACES.md``, section Evaluatio
   :func:`trajectory_from_motions`, :func:`motions_from_trajectory`
 - alignment: :data:`ALIGNMENTS`, :func:`align_trajectory`, :func:`umeyama`
 - metrics: :func:`evaluate_sequence`, :func:`evaluate_sequence_detailed`, :func:`evaluate`
-  (the ``metrics.json`` dict)
+  (the ``metrics.json`` dict), :func:`summarize_metrics` (that dict of per-sequence metrics)
 - depth: :func:`depth_errors` (Eigen et al.'s seven errors, Monodepth2's protocol), :func:`crop_mask`,
   :func:`resize_depth`, :func:`predict_depths`, :func:`sequence_depth_errors`,
   :func:`evaluate_depth_sequence`, :func:`disparity_image`, :func:`depth_strip`, :func:`format_depth_table`
@@ -47,6 +47,7 @@ _HOMES = {  # name -> the submodule that defines it
     "evaluate_sequence": "kitti_metrics",
     "evaluate_sequence_detailed": "kitti_metrics",
     "path_distances": "kitti_metrics",
+    "summarize_metrics": "kitti_metrics",
     "plot_rotation_errors": "plots",
     "plot_segment_errors": "plots",
     "plot_trajectories": "plots",
@@ -103,6 +104,7 @@ __all__ = [
     "SCALINGS",
     "crop_mask",
     "depth_errors",
+    "depth_strip",
     "disparity_image",
     "evaluate_depth_sequence",
     "format_depth_table",
@@ -114,6 +116,7 @@ __all__ = [
     "SequenceEvaluation",
     "average_metrics",
     "evaluate",
+    "summarize_metrics",
     "evaluate_sequence",
     "evaluate_sequence_detailed",
     "path_distances",
