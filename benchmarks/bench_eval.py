@@ -1,12 +1,12 @@
 """Speed of the KITTI evaluation: all eleven ground-truth sequences 00-10 against a perturbed copy.
 
-    RAUMVO_SHARED_DATA=../shared/data python benchmarks/bench_eval.py [--passes 7] [--loop-reference]
+    RAUMVO_SHARED_DATA=../shared/data python benchmarks/bench_eval.py [--passes 7]
 
 For every alignment, times ``raumvo_jax.eval.evaluate`` on the 23,201 frames of
 00-10 held in memory (file reading timed separately), median over passes.
-With ``--loop-reference``, alternates passes with a straight per-pose Python
-transcription of the protocol (tests/eval_synthetic.reference_metrics, the
-style of kitti-odom-eval) for 7dof, and checks both agree.
+The whole command against the field's tool (DF-VO's evaluation) is
+``benchmarks/bench_eval_command.py``; the float64 per-pose transcription of the protocol that
+the tests check the evaluator against is ``tests/eval_synthetic.reference_metrics``.
 Prints a table and one JSON line.
 """
 
@@ -45,7 +45,6 @@ def perturbed_copy(T_w: np.ndarray, seed: int) -> np.ndarray:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--passes", type=int, default=7)
-    parser.add_argument("--loop-reference", action="store_true")
     args = parser.parse_args()
     poses_dir = DATA / "kitti_odometry" / "poses"
     if not poses_dir.is_dir():
@@ -70,32 +69,12 @@ def main() -> int:
                           "t_err_total_avg": out["total_avg"]["t_err"]}
         rows.append((align, np.median(times), np.min(times), out["total_avg"]["t_err"], out["total_avg"]["ate"]))
 
-    loop = None
-    if args.loop_reference:
-        sys.path.insert(0, str(REPO / "tests"))
-        from eval_synthetic import reference_metrics
-
-        ours_t, loop_t = [], []
-        for _ in range(2):  # A B A B
-            t = time.perf_counter()
-            ours = evaluate(gt, pred, "7dof")
-            ours_t.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            ref = {n: reference_metrics(gt[n], pred[n], np.arange(gt[n].shape[0]), "7dof") for n in names}
-            loop_t.append(time.perf_counter() - t)
-        worst = max(abs(ours["sequences"][n][k] - ref[n][k]) / abs(ref[n][k])
-                    for n in names for k in ("t_err", "r_err", "ate", "rpe_trans", "rpe_rot"))
-        loop = {"ours_s": float(np.median(ours_t)), "loop_s": float(np.median(loop_t)), "max_rel_diff": float(worst)}
-
     print(f"KITTI evaluation, sequences 00-10 ({frames} frames), median of {args.passes} passes; reading 11 files: {read_s:.3f} s")
     print(f"{'alignment':<12}{'median (s)':>12}{'min (s)':>10}{'Tot.Avg t_err %':>17}{'ATE m':>9}")
     for align, med, mn, terr, ate in rows:
         print(f"{align:<12}{med:>12.3f}{mn:>10.3f}{terr:>17.3f}{ate:>9.3f}")
-    if loop:
-        print(f"loop reference (7dof, per-pose Python): {loop['loop_s']:.2f} s vs ours {loop['ours_s']:.3f} s "
-              f"({loop['loop_s'] / loop['ours_s']:.0f}x); max relative difference {loop['max_rel_diff']:.1e}")
     print(json.dumps({"benchmark": "eval_kitti_00_10", "frames": frames, "passes": args.passes, "read_s": read_s,
-                      "alignments": results, "loop_reference": loop, "load_avg_1min": os.getloadavg()[0]}))
+                      "alignments": results, "load_avg_1min": os.getloadavg()[0]}))
     return 0
 
 

@@ -17,12 +17,8 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[1]
 LINT = shutil.which("lint-imports") or os.path.join(os.path.dirname(sys.executable), "lint-imports")
 
-# Imports that break the rule today; each names why.
-KNOWN = {
-    # --loop-reference times the tests' independent float64 transcription of the KITTI protocol
-    # against the package: it stays in tests/ (in the package it would not be independent)
-    ("benchmarks/bench_eval.py", "eval_synthetic"),
-}
+# Imports that break the rule today, each with why (none: keep it so).
+KNOWN: set[tuple[str, str]] = set()
 # The application layer: scripts use the library below it, not the commands or the demo.
 APPLICATION = ("raumvo_jax.demo", "raumvo_jax.cli", "raumvo_jax._odometry_cli", "raumvo_jax._train_cli",
                "raumvo_jax._depth_cli")
