@@ -133,13 +133,13 @@ def test_resuming_a_damaged_checkpoint_is_one_line(world, fresh_run, capsys):
 
 _TERMINATED = textwrap.dedent("""
     import os, signal, sys, time
-    from raumvo_jax import _epoch_eval, cli
+    from raumvo_jax import cli, evaluation
 
     def train_evaluated(config, data, workdir, **kwargs):
         print("training", flush=True)
         time.sleep(120)
 
-    _epoch_eval.train_evaluated = train_evaluated
+    evaluation.train_evaluated = train_evaluated
     sys.exit(cli.main(["train", "--config", "smoke", "--data", sys.argv[1], "--workdir", sys.argv[2], "--no-progress",
                        "--config.loss.rotation=0"]))
 """)
