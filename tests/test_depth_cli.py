@@ -62,6 +62,7 @@ def _sequence(world):
     return open_kitti_sequence(str(world), "00")
 
 
+@pytest.mark.slow
 def test_data_writes_depths_pictures_and_the_errors_of_both_scalings(world, run_dir, model, tmp_path, capsys):
     out = tmp_path / "out"
     code, err = _run(capsys, "--checkpoint", run_dir, "--data", world, "--seqs", "00", "--out", out,
@@ -216,6 +217,7 @@ def _raw_expected(root, folder, frames, model, velodyne_depth=True):
     return _expected_depths(model, images, drive.sequence.image_size), gts
 
 
+@pytest.mark.slow
 def test_raw_split_is_scored_as_one_set_against_the_lidar_depth(world, run_dir, model, tmp_path, capsys):
     root = _raw_root(world, tmp_path)
     split = tmp_path / "eigen_test.txt"
@@ -309,6 +311,7 @@ def test_raw_on_the_real_sample(shared_data, run_dir, model, tmp_path, capsys):
 
 # ----------------------------------------------------------------------------- issue 22
 
+@pytest.mark.slow
 def test_full_disk_is_one_line_naming_the_file_and_leaves_no_folder(run_dir, world, tmp_path):
     """A 64x32 depth map (8.3 kB) past a 3000-byte file limit: EFBIG through the atomic writer
     (``np.save`` said "N requested and M written", no path, and left ``--out``)."""

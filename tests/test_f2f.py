@@ -181,6 +181,7 @@ def test_translation_origin_is_the_linear_essential_matrix_translation(clean_sce
             assert np.all(angle_deg(t, truth) < tolerance_deg), angle_deg(t, truth)
 
 
+@pytest.mark.slow
 def test_noise_free_recovers_pose_exactly(clean_scenes):
     fa, fb = _bearings(clean_scenes)
     R0 = perturb_rotation(clean_scenes.R_a_b, 8.0, np.random.default_rng(3))
@@ -197,6 +198,7 @@ def test_noise_free_recovers_pose_exactly(clean_scenes):
     assert res.num_steps.dtype == jnp.int32 and np.all(np.asarray(res.num_valid) == N)
 
 
+@pytest.mark.slow
 def test_noisy_solution_is_a_minimum_of_the_direct_eigenvalue_cost(scenes):
     fa, fb = (jnp.asarray(x) for x in _bearings(scenes))
     R0 = jnp.asarray(np.broadcast_to(np.eye(3), (B, 3, 3)))
@@ -571,6 +573,7 @@ def test_float32_solve_stays_float32_and_stops_at_the_rounding_floor():
     assert loss(with_floor) <= loss(without) * (1 + 1e-4), (loss(with_floor), loss(without))
 
 
+@pytest.mark.slow
 def test_unrolled_adjoint_equals_optimistix_checkpointed_adjoint():
     """The bounded scan differentiates the same iterates as optx.RecursiveCheckpointAdjoint,
     vmapped with members stopping at different steps, truncated (3 steps) and converged (40)."""

@@ -178,6 +178,7 @@ def test_unet_matches_numpy_float64_reference():
     np.testing.assert_allclose(np.asarray(dense[0]), want[..., :128], rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_detect_pads_crops_and_masks():
     sd = _random_state_dict(3)
     variables = disk_variables(sd)
@@ -255,6 +256,7 @@ def test_subpixel_offsets_match_float64_newton_step_and_refuse_non_maxima():
     assert kept > 5
 
 
+@pytest.mark.slow
 def test_detect_subpixel_moves_keypoints_only():
     variables = disk_variables(_random_state_dict(3))
     image = np.random.default_rng(4).random((37, 50, 3)).astype(np.float32)

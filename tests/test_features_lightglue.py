@@ -310,6 +310,7 @@ def test_model_against_float64_numpy_forward(tiny):
                                rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_padding_does_not_change_real_scores(tiny):
     _, variables = tiny
     m, n, k = 7, 5, 12

@@ -203,6 +203,7 @@ def _shift_columns(image, shift):
     return image[:, :, np.clip(np.arange(w) + shift, 0, w - 1)]
 
 
+@pytest.mark.slow
 def test_triplet_losses_follow_the_pose_convention():
     """Sideways motion over a fronto-parallel plane: a known one-pixel shift between the frames.
 

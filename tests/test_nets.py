@@ -66,6 +66,7 @@ def test_published_sizes():
     assert _count(pose_vars["params"]["decoder"]) == 512 * 256 + 256 + 2 * (9 * 256 * 256 + 256) + 256 * 6 + 6
 
 
+@pytest.mark.slow
 def test_shapes_and_ranges_of_small_networks():
     x = jax.random.uniform(jax.random.key(0), (2, 64, 96, 3), jnp.float32)
     depth_net = DepthNet(stage_sizes=(1, 1, 1, 1), width_divisor=8)

@@ -202,6 +202,7 @@ class _TinyNet(nn.Module):
         return PoseDecoder(channels=8, conv=self.conv)(x)
 
 
+@pytest.mark.slow
 def test_tiny_network_gradient_equal_with_both_backends(onednn):
     images = jax.random.uniform(jax.random.key(0), (3, 16, 24, 6), jnp.float32)
     abstract = jax.eval_shape(lambda x: _TinyNet(nn.Conv).init(jax.random.key(1), x), images)

@@ -102,6 +102,7 @@ def test_log_gradients_match_finite_differences(theta):
     check_grads(jax.jit(f), (jnp.zeros(3),), order=1, modes=["fwd", "rev"], eps=1e-6)
 
 
+@pytest.mark.slow
 def test_gradients_finite_at_identity():
     g = jax.grad(lambda w: jnp.sum(so3.log(so3.exp(w)) ** 2))(jnp.zeros(3))
     assert np.all(np.isfinite(g))

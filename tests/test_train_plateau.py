@@ -88,6 +88,7 @@ def test_equal_settings_give_equal_optimizers_so_jit_reuses_the_step():
     assert make_optimizer(c.optim) != make_optimizer(a.optim)
 
 
+@pytest.mark.slow
 def test_a_checkpoint_saved_before_the_plateau_moved_into_opt_state_is_restored(tmp_path):
     """Its ``opt_state`` is Adam's alone and ``meta["plateau"]`` the rule's state: restored into a
     :class:`PlateauState` of the same numbers, the meta without ``plateau``."""

@@ -107,6 +107,7 @@ def test_learning_rate_is_state(setup):
     assert float(metrics["learning_rate"]) == pytest.approx(0.5 * config.optim.learning_rate)
 
 
+@pytest.mark.slow
 def test_equal_config_sections_reuse_the_compiled_step(setup):
     """No cache of ours: the sections are static arguments, and jax's cache finds an equal one (a
     config loaded again, another section changed); a changed section compiles anew."""
