@@ -73,11 +73,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @contextlib.contextmanager
 def _stage(timings: dict, key: str, number: int, text: str):
-    """Print ``[number/5] text`` and record the block's seconds as ``timings[key]``."""
+    """Print ``[number/5] text`` and record the block's wall seconds as ``timings[key]`` (``key`` ends
+    in ``_s``) and its CPU seconds (this process and its finished children) as ``timings[KEY_cpu_s]``."""
     print(f"[{number}/5] {text}", flush=True)
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), _cpu_seconds()
     yield
     timings[key] = time.perf_counter() - started
+    timings[key[:-2] + "_cpu_s"] = _cpu_seconds() - cpu
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU seconds of this process and of its waited-for children (the C++ compiler)."""
+    import resource
+
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def run(args) -> int:
@@ -98,7 +108,8 @@ def run(args) -> int:
     summary = run_demo(out, frames=args.frames, test_frames=args.test_frames, train_minutes=args.train_minutes,
                        progress=progress)
     print()
-    print(f"raumvo demo finished in {time.perf_counter() - started:.0f} s. Where everything is:")
+    print(f"raumvo demo finished in {time.perf_counter() - started:.0f} s (training with {summary['conv_backend']}'s "
+          f"convolutions). Where everything is:")
     for key, value in summary["paths"].items():
         print(f"  {key:<22} {value}")
     print()
@@ -113,7 +124,8 @@ RUNS = (("Simple-Mono-VO (pose_net)", "simple_mono_vo", "pose_net"), ("RAUM-VO (
 def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], test_frames: int = DEMO["test_frames"],
              train_minutes: float = DEMO["train_minutes"], progress: bool = True, train_overrides=(),
              settings: dict | None = None) -> dict:
-    """The five stages; returns {"paths": {...}, "metrics": {...}, "depth": {...}, "table": markdown, "timings": {...}}.
+    """The five stages; returns {"paths": {...}, "metrics": {...}, "depth": {...}, "table": markdown, "timings": {...},
+    "conv_backend": the training's convolutions, "xla" or "onednn"}.
 
     settings: :data:`DEMO` (default) or a dict with its keys (the tests' tiny world and config).
     """
@@ -135,9 +147,9 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], test_frames: in
     steps = max(4, int(round(train_minutes * 60.0 / demo["seconds_per_step"])))
     with _stage(timings, "train_s", 3, f"training a small model: {steps} steps, about {train_minutes:g} minutes "
                 f"here (phase 1, then phase 2 with the F2F rotation loss)"):
-        train_small(world, checkpoint, train_names, demo["train_config"],
-                    overrides=list(demo["train_overrides"]) + list(train_overrides),
-                    image_size=size, steps=steps, epochs=4, progress=progress)
+        trained = train_small(world, checkpoint, train_names, demo["train_config"],
+                              overrides=list(demo["train_overrides"]) + list(train_overrides),
+                              image_size=size, steps=steps, epochs=4, progress=progress)
     with _stage(timings, "odometry_s", 4, f"odometry of test sequence {test_name}: pose_net and raumvo"):
         sequence, models, reports = _odometry(test_world, test_name, checkpoint, out / "trajectories", progress)
     with _stage(timings, "score_s", 5, "scoring (KITTI metrics with 7-DoF alignment, depth against the exact "
@@ -149,13 +161,15 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], test_frames: in
                                              "metrics": metrics, "depth": depth,
                                              "depth_strip": {"path": written["depth strip"],
                                                              "frame": written["strip_frame"]},
-                                             "timings_s": timings}, sort_keys=False)
+                                             "conv_backend": trained["conv_backend"], "timings_s": timings},
+                      sort_keys=False)
     paths = {"world (KITTI layout)": str(world), "test world": str(test_world),
              "match caches": f"{cache_folder(world)}, {cache_folder(test_world)}", "checkpoint": str(checkpoint),
              "trajectories": str(out / "trajectories"), "table": written["table"],
              "metrics": str(out / "metrics.json"), "trajectory plot": written["trajectory plot"],
              "depth strip": written["depth strip"]}
-    return {"paths": paths, "metrics": metrics, "depth": depth, "table": written["text"], "timings": timings}
+    return {"paths": paths, "metrics": metrics, "depth": depth, "table": written["text"], "timings": timings,
+            "conv_backend": trained["conv_backend"]}
 
 
 def _render(demo: dict, world: pathlib.Path, test_world: pathlib.Path, frames: int, test_frames: int,

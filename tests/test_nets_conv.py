@@ -17,7 +17,7 @@ from raumvo_jax.nets.onednn import (OneDNNConv, OneDNNUnavailable, _build, conv_
                                     conv_general_dilated_onednn, conv_input_grad_onednn, conv_weight_grad_onednn)
 from raumvo_jax.nets.pose import PoseDecoder
 from raumvo_jax.nets.resnet import BasicBlock
-from raumvo_jax.train.state import conv_backend, host_init, make_models
+from raumvo_jax.train.state import choose_conv_backend, conv_backend, host_init, make_models
 
 NHWC = ("NHWC", "HWIO", "NHWC")
 
@@ -240,20 +240,12 @@ def test_backend_names_and_missing_onednn(monkeypatch):
     for nets in (make_models({}), make_models({"conv_backend": "onednn", "dtype": "bfloat16"}, xla_convolutions=True)):
         assert [net.conv for net in nets] == [nn.Conv, nn.Conv]  # nothing checked or built for XLA's
     assert DepthNet().conv is PoseNet().conv is nn.Conv
-    with pytest.raises(ValueError, match=r"config model.conv_backend must be one of \['xla', 'onednn'\], got 'cudnn'"):
+    with pytest.raises(ValueError, match=r"config model.conv_backend must be one of \['auto', 'xla', 'onednn'\], got 'cudnn'"):
         conv_backend({"conv_backend": "cudnn"})
     with pytest.raises(ValueError, match="config model.conv_backend='onednn' needs model.dtype 'float32'"):
         conv_backend({"conv_backend": "onednn", "dtype": "bfloat16"})
 
-    real = importlib.metadata.distribution
-
-    def no_onednn(name):
-        if name.startswith("onednn"):
-            raise importlib.metadata.PackageNotFoundError(name)
-        return real(name)
-
-    monkeypatch.setattr(_build, "_registered", False)
-    monkeypatch.setattr(importlib.metadata, "distribution", no_onednn)
+    _without_onednn(monkeypatch)
     with pytest.raises(ValueError, match=r"config model.conv_backend='onednn': oneDNN is not installed .*"
                                          r"pip install 'raumvo-jax\[onednn\]'"):
         make_models({"conv_backend": "onednn"})
@@ -276,3 +268,41 @@ def test_missing_compiler_and_cached_build(onednn, monkeypatch, tmp_path):
     changed.write_text(_build._SOURCE.read_text() + "\n// changed\n")
     monkeypatch.setattr(_build, "_SOURCE", changed)
     assert _build._build_plan()[0] != target
+
+
+def _without_onednn(monkeypatch):
+    """As on a machine without the onednn wheels (the custom calls not registered in this process)."""
+    real = importlib.metadata.distribution
+
+    def no_onednn(name):
+        if name.startswith("onednn"):
+            raise importlib.metadata.PackageNotFoundError(name)
+        return real(name)
+
+    monkeypatch.setattr(_build, "_registered", False)
+    monkeypatch.setattr(importlib.metadata, "distribution", no_onednn)
+
+
+def test_auto_picks_onednn_where_it_runs(onednn):
+    assert choose_conv_backend({"conv_backend": "auto"}) == ("onednn", "model.conv_backend='auto': oneDNN's "
+                                                                       "convolutions on the CPU")
+    assert [net.conv for net in make_models({"conv_backend": "auto"})] == [OneDNNConv, OneDNNConv]
+    from raumvo_jax import configs
+
+    assert configs.load("paper").model.conv_backend == "auto"  # the packaged configs' default
+
+
+def test_auto_falls_back_to_xla_and_says_why(monkeypatch):
+    backend, why = choose_conv_backend({"conv_backend": "auto", "dtype": "bfloat16"})
+    assert backend == "xla" and "need float32, model.dtype is 'bfloat16'" in why
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert choose_conv_backend({"conv_backend": "auto"}) == ("xla", "model.conv_backend='auto': XLA's "
+                                                                    "convolutions on gpu")
+    monkeypatch.undo()
+    _without_onednn(monkeypatch)
+    backend, why = choose_conv_backend({"conv_backend": "auto"})
+    assert backend == "xla" and why.startswith("model.conv_backend='auto': XLA's convolutions, oneDNN's cannot run "
+                                               "here (oneDNN is not installed (onednn-")
+    assert [net.conv for net in make_models({"conv_backend": "auto"})] == [nn.Conv, nn.Conv]
+    with pytest.raises(ValueError, match="config model.conv_backend='onednn': oneDNN is not installed"):
+        conv_backend({"conv_backend": "onednn"})  # asked for by name: an error, never a silent fallback

@@ -125,7 +125,7 @@ SCHEMA: dict[str, Field] = {
     "model.min_depth": Field(_FLOAT, check=_positive),
     "model.max_depth": Field(_FLOAT, check=_positive),
     "model.dtype": Field(_STR, check=_choice("float32", "bfloat16")),
-    "model.conv_backend": Field(_STR, check=_choice("xla", "onednn")),
+    "model.conv_backend": Field(_STR, check=_choice("auto", "xla", "onednn")),
     "model.pretrained": Field(_STR, optional=True),
     "model.encoder_blocks": Field(_INT, list_of=True, length=4, check=_all_positive),
     "model.width_divisor": Field(_INT, check=_at_least(1)),

@@ -42,7 +42,7 @@ from raumvo_jax.train.checkpoint import (discard_after, latest_step, restore_che
                                          write_run_config)
 from raumvo_jax.train.crash_points import crash_point
 from raumvo_jax.train.plateau import plateau_update
-from raumvo_jax.train.state import create_train_state, learning_rate
+from raumvo_jax.train.state import choose_conv_backend, create_train_state, learning_rate
 from raumvo_jax.train.step import make_mesh, make_train_step, replicate, shard_batch
 
 __all__ = ["train", "TrainingError", "open_training_data", "train_epoch", "adjust_learning_rate", "evaluate_epoch",
@@ -420,7 +420,8 @@ def _make_loader(config, sequences, caches):
 
 def train(config, data_root, workdir, *, evaluate: Callable | None = None, data=None, overwrite: bool = False,
           stop_after_steps: int | None = None, progress: bool = True, devices=None) -> dict:
-    """Train (or resume) a run; returns a summary dict (epochs, steps, best scores, skipped updates).
+    """Train (or resume) a run; returns a summary dict (epochs, steps, best scores, skipped updates, the
+    convolutions used: ``conv_backend``, "xla" or "onednn", also printed at the start).
 
     config: a config of :mod:`raumvo_jax.configs` (validated again here, so a config built or
     edited in a script is checked before anything is written). evaluate: ``evaluate(model,
@@ -445,6 +446,9 @@ def train(config, data_root, workdir, *, evaluate: Callable | None = None, data=
     primary = distributed.is_primary()
     resume = _open_workdir(workdir, config, overwrite, primary)
     progress = progress and primary
+    backend, why = choose_conv_backend(config.model)  # builds oneDNN's custom calls on first use
+    if primary:
+        print(f"convolutions: {backend} ({why})", flush=True)
     try:
         state, meta = _initial_state(config, workdir, resume, loader, primary)
         state = replicate(state, mesh)
@@ -469,7 +473,7 @@ def train(config, data_root, workdir, *, evaluate: Callable | None = None, data=
         loader.close()
     return {"epoch": meta["epoch"], "step": int(distributed.host_value(state.step)), "phase": meta["phase"],
             "best": meta["best"], "num_skipped": int(distributed.host_value(state.num_skipped)),
-            "workdir": os.fspath(workdir)}
+            "workdir": os.fspath(workdir), "conv_backend": backend}
 
 
 # ----------------------------------------------------------------------------- plots

@@ -22,7 +22,7 @@ from raumvo_jax.nets.pose import POSE_OUTPUT_SCALE
 from raumvo_jax.train.plateau import PlateauAdam
 
 __all__ = ["TrainState", "create_train_state", "abstract_train_state", "make_models", "make_optimizer", "set_learning_rate",
-           "learning_rate", "compute_dtype", "conv_backend"]
+           "learning_rate", "compute_dtype", "conv_backend", "choose_conv_backend"]
 
 
 class TrainState(flax.struct.PyTreeNode):
@@ -44,28 +44,43 @@ def compute_dtype(model_config: dict):
 
 
 def conv_backend(model_config: dict) -> str:
-    """The config's ``model.conv_backend`` ("xla", the default, or "onednn"), checked usable here.
+    """The convolutions ``model.conv_backend`` picks here: "xla" or "onednn" (see :func:`choose_conv_backend`)."""
+    return choose_conv_backend(model_config)[0]
 
-    "xla": ``flax.linen.Conv`` as it is. "onednn": the optional CPU plugin
-    :mod:`raumvo_jax.nets.onednn` (oneDNN on CPU, XLA on other platforms), whose custom calls
-    are built now, so that a missing oneDNN or compiler is one clear ValueError before any work
-    starts; it needs ``model.dtype`` float32.
+
+def choose_conv_backend(model_config: dict) -> tuple[str, str]:
+    """``(backend, why)``: the convolutions of the config's ``model.conv_backend``, checked usable here.
+
+    "xla" (a plain dict without the key): ``flax.linen.Conv`` as it is. "onednn": the CPU plugin
+    :mod:`raumvo_jax.nets.onednn`, whose custom calls are built now (cached, once per
+    machine), so that a missing oneDNN or compiler is one clear ValueError before any work
+    starts; it needs ``model.dtype`` float32. "auto" (the packaged configs' default): "onednn"
+    where it can run (float32, JAX's default backend the CPU, oneDNN's library and a C++
+    compiler present), else "xla"; ``why`` says which and why, in one line for the run's log.
     """
-    names = ("xla", "onednn")
+    names = ("auto", "xla", "onednn")
     name = model_config.get("conv_backend", "xla")
     if name not in names:
         raise ValueError(f"config model.conv_backend must be one of {list(names)}, got {name!r}")
-    if name == "onednn":
-        if compute_dtype(model_config) != jnp.float32:
-            raise ValueError(f"config model.conv_backend='onednn' needs model.dtype 'float32', "
-                             f"got {model_config.get('dtype')!r}")
-        from raumvo_jax.nets import onednn  # the plugin: imported only when chosen
+    if name == "xla":
+        return "xla", "model.conv_backend='xla'"
+    float32 = compute_dtype(model_config) == jnp.float32
+    if name == "onednn" and not float32:
+        raise ValueError(f"config model.conv_backend='onednn' needs model.dtype 'float32', "
+                         f"got {model_config.get('dtype')!r}")
+    if name == "auto" and not float32:
+        return "xla", f"model.conv_backend='auto': oneDNN's convolutions need float32, model.dtype is {model_config.get('dtype')!r}"
+    if name == "auto" and jax.default_backend() != "cpu":
+        return "xla", f"model.conv_backend='auto': XLA's convolutions on {jax.default_backend()}"
+    from raumvo_jax.nets import onednn  # the plugin: imported only when it may be chosen
 
-        try:
-            onednn.register()
-        except onednn.OneDNNUnavailable as exc:
-            raise ValueError(f"config model.conv_backend={name!r}: {exc}") from exc
-    return name
+    try:
+        onednn.register()
+    except onednn.OneDNNUnavailable as exc:
+        if name == "auto":
+            return "xla", f"model.conv_backend='auto': XLA's convolutions, oneDNN's cannot run here ({str(exc).splitlines()[0]})"
+        raise ValueError(f"config model.conv_backend={name!r}: {exc}") from exc
+    return "onednn", f"model.conv_backend={name!r}: oneDNN's convolutions on the CPU"
 
 
 def make_models(model_config: dict, *, xla_convolutions: bool = False):

@@ -42,6 +42,7 @@ _FLAGS = ("-O2", "-std=c++17", "-shared", "-fPIC", "-w")
 
 _lock = threading.Lock()
 _registered = False
+_failed_build: "OneDNNUnavailable | None" = None  # a compile that failed: not tried again in this process
 
 
 class OneDNNUnavailable(RuntimeError):
@@ -105,14 +106,19 @@ def _build() -> pathlib.Path:
     """Compile (or find the cached build of) the custom calls; returns the shared library's path."""
     from raumvo_jax._atomic import atomic_path
 
+    global _failed_build
     target, cmd = _build_plan()
     if target.is_file():
         return target
+    if _failed_build is not None:
+        raise _failed_build
     with atomic_path(target, suffix=".so") as tmp:
         cmd = [*cmd, "-o", tmp]
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode:
-            raise OneDNNUnavailable(f"building the oneDNN custom calls failed ({' '.join(cmd)}):\n{out.stderr[-2000:]}")
+            _failed_build = OneDNNUnavailable(f"building the oneDNN custom calls failed ({' '.join(cmd)}):\n"
+                                              f"{out.stderr[-2000:]}")
+            raise _failed_build
     return target
 
 
