@@ -39,7 +39,8 @@ import time
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 _CHILD = r'''
-import json, os, resource, sys, time
+import faulthandler, json, os, resource, sys, time
+faulthandler.enable()  # a crash in a custom call: the Python stack of every thread on stderr
 t0_wall = time.perf_counter()
 if {source!r}:
     sys.path.insert(0, {source!r})  # another checkout's raumvo_jax (before the editable install's finder)
@@ -80,6 +81,8 @@ def booked(name, fn):
             dw, dc = time.perf_counter() - w, cpu() - c
             stack.pop()
             row["wall_s"] += dw; row["cpu_s"] += dc; row["calls"] += 1
+            print(f"[bench_demo] {{key}}: {{dw:.1f}} s wall, {{dc:.1f}} s CPU (load {{os.getloadavg()[0]:.1f}})",
+                  file=sys.stderr, flush=True)
             if outer is not None:  # the outer row keeps only its own time
                 rows[outer]["wall_s"] -= dw; rows[outer]["cpu_s"] -= dc
     return wrapper

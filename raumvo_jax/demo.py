@@ -5,9 +5,9 @@
    a 90 deg turn, so that KITTI's t_err and r_err, which need 100 m segments, are defined),
    with ground-truth poses and depth;
 2. match consecutive frames (SIFT, the match cache of ``raumvo_jax.features``);
-3. train a tiny model for a few minutes: phase 1 (Simple-Mono-VO), then phase 2 (RAUM-VO:
-   depth consistency and the F2F rotation loss); each epoch's record
-   (``checkpoint/metrics_epochs.jsonl``) holds the odometry and the depth errors on the
+3. train a tiny model for a minute or two: phase 1 (Simple-Mono-VO), then phase 2 (RAUM-VO:
+   depth consistency and the F2F rotation loss); the records of the epochs that end a phase
+   (``checkpoint/metrics_epochs.jsonl``) hold the odometry and the depth errors on the
    training sequences;
 4. run odometry on the test sequence in the modes ``pose_net`` (phase-1 network) and
    ``raumvo`` (phase-2 network, rotation from F2F started at the network's rotation);
@@ -37,12 +37,12 @@ from raumvo_jax._errors import UserError
 from raumvo_jax._paths import check_outputs
 from raumvo_jax.eval.depth import depth_strip  # one home (eval.depth); demo.depth_strip kept for callers
 
-# The demo's world and training: small enough for under 5 minutes on an idle 2-core CPU.
+# The demo's world and training: small enough for three minutes from a cold start on an idle 2-core CPU.
 DEMO = {
     "seed": 0,
     "image_size": (192, 64),
     "train_sequences": [0, 1],
-    "frames": 120,             # per training sequence
+    "frames": 60,              # per training sequence (40 phase-1 steps of batch 4 see each triplet ~1.4 times)
     # The test sequence: world seed 0's sequence 13 ("noloop" route) at 200 frames drives 178 m
     # at 3.3-15 m/s (no stop) with a 90 deg turn (frames 40-70) and the start of a second one at
     # its end: 100 m segments exist, so t_err and r_err are numbers (tests/test_demo.py checks it).
@@ -50,13 +50,18 @@ DEMO = {
     "test_frames": 200,
     "matcher": "sift",
     "train_config": "cpu_small",
-    "train_minutes": 3.0,
-    "seconds_per_step": 1.5,   # cpu_small at 192x64, batch 4, on 2 cores (sets the step count)
+    "train_minutes": 1.5,
+    "seconds_per_step": 1.5,   # the mean of 2/3 phase-1 and 1/3 phase-2 steps at 192x64, batch 4, 2 cores
+    # Three epochs: two of phase 1, one of phase 2; the odometry on the training sequences after
+    # each phase (eval.every=2: after epochs 1 and 2) picks the two checkpoints.
+    "epochs": 3,
+    "phase2_epoch": 2,
     # cpu_small's pose settings (zero start, outputs scaled 0.1 / 1.0, depth 0.01-10) are tuned
-    # for its hour of training; after the demo's ~120 steps they leave the phase-1 rotation
+    # for its hour of training; after the demo's few steps they leave the phase-1 rotation
     # wild (measured: 27.9 deg per frame RPE). Monodepth2's own settings suit a short run.
     "train_overrides": ["model.pose_zero_init=False", "model.pose_translation_scale=0.01",
-                        "model.pose_rotation_scale=0.01", "model.min_depth=0.1", "model.max_depth=100.0"],
+                        "model.pose_rotation_scale=0.01", "model.min_depth=0.1", "model.max_depth=100.0",
+                        "eval.every=2"],
 }
 
 
@@ -149,7 +154,8 @@ def run_demo(out: pathlib.Path, *, frames: int = DEMO["frames"], test_frames: in
                 f"here (phase 1, then phase 2 with the F2F rotation loss)"):
         trained = train_small(world, checkpoint, train_names, demo["train_config"],
                               overrides=list(demo["train_overrides"]) + list(train_overrides),
-                              image_size=size, steps=steps, epochs=4, progress=progress)
+                              image_size=size, steps=steps, epochs=demo.get("epochs", 4),
+                              phase2_epoch=demo.get("phase2_epoch"), progress=progress)
     with _stage(timings, "odometry_s", 4, f"odometry of test sequence {test_name}: pose_net and raumvo"):
         sequence, models, reports = _odometry(test_world, test_name, checkpoint, out / "trajectories", progress)
     with _stage(timings, "score_s", 5, "scoring (KITTI metrics with 7-DoF alignment, depth against the exact "
@@ -194,7 +200,7 @@ def _odometry(test_world: pathlib.Path, test_name: str, checkpoint: pathlib.Path
               progress: bool):
     """Stage 4: each of :data:`RUNS` on the test sequence (odometry, KITTI metrics, depth errors),
     trajectories written to ``trajectories/MODE``; returns (sequence, {label: model}, {label: Report})."""
-    from raumvo_jax import evaluation, odometry
+    from raumvo_jax import evaluation
     from raumvo_jax.features import cache_folder
     from raumvo_jax.train import load_model
 
@@ -203,7 +209,8 @@ def _odometry(test_world: pathlib.Path, test_name: str, checkpoint: pathlib.Path
     models, reports = {}, {}
     for label, which, mode in RUNS:
         models[label] = load_model(str(checkpoint), which)
-        settings = evaluation.EvaluationSettings(odometry=odometry.OdometrySettings(mode=mode, max_matches=256))
+        # the run's own settings (matches, F2F, batch): the programs the epoch evaluation compiled
+        settings = evaluation.EvaluationSettings(odometry=evaluation.odometry_settings(models[label].config, mode))
         reports[label] = evaluation.evaluate_checkpoint(models[label], [sequence], settings, matches=caches,
                                                         progress=progress)
         reports[label].save(trajectories / mode)
@@ -247,7 +254,9 @@ def write_depth_strip(path: pathlib.Path, model, sequence, index: int) -> pathli
     from raumvo_jax.odometry import network_frame
 
     image = np.asarray(sequence.image(index))
-    predicted = np.asarray(model.predict_depth(network_frame(image, model.image_size)[None]))[0, ..., 0]
+    # a batch of the odometry's size (the frame repeated): the depth program the evaluation compiled
+    batch = np.repeat(network_frame(image, model.image_size)[None], int(model.config.eval.batch_size), axis=0)
+    predicted = np.asarray(model.predict_depth(batch))[0, ..., 0]
     strip = depth_strip(image, predicted, sequence.depth(index))
     path = pathlib.Path(path)
     with atomic_path(path, suffix=".png") as tmp:

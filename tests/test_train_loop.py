@@ -465,3 +465,26 @@ def test_depth_frames_spread_evenly_and_means_skip_sequences_without_depth():
     assert means["median"]["scale_median"] == pytest.approx(0.6)
     assert (means["median"]["num_images"], means["median"]["num_pixels"]) == (8, 80)
     assert mean_depth_scores({"00": None}) is None and mean_depth_scores({}) is None
+
+
+def test_the_runs_log_names_its_convolutions(world, config, tmp_path, capsys, monkeypatch):
+    """train() says which convolutions it trains with (model.conv_backend "auto" picks them) before the first step."""
+    from raumvo_jax.train import loop
+    from raumvo_jax.train.state import choose_conv_backend
+
+    class Stop(Exception):
+        pass
+
+    def stop(*args, **kwargs):
+        raise Stop
+
+    monkeypatch.setattr(loop, "_initial_state", stop)  # the line comes first: nothing trained here
+    for name in ("xla", "auto"):
+        with pytest.raises(Stop):
+            train(apply_overrides(config, [f"model.conv_backend={name}"]), world, tmp_path / name, progress=False)
+        said = capsys.readouterr().out
+        if name == "xla":
+            assert "convolutions: xla (model.conv_backend='xla')\n" in said
+        else:
+            backend, why = choose_conv_backend({"conv_backend": "auto"})
+            assert backend in ("xla", "onednn") and f"convolutions: {backend} ({why})\n" in said

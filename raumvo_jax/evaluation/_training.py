@@ -114,16 +114,17 @@ def train_evaluated(config, data_root, workdir, **train_kwargs) -> dict:
 
 
 def train_small(root, workdir, train_names, config, *, overrides=(), image_size=None, steps: int | None = None,
-                epochs: int = 4, progress: bool = True) -> dict:
+                epochs: int = 4, phase2_epoch: int | None = None, progress: bool = True) -> dict:
     """A short two-phase run of ``raumvo_jax.train.train`` on ``root``'s ``train_names``.
 
     config: a packaged config name (``"cpu_small"``) or a config file
     (:func:`raumvo_jax.configs.load`); overrides: ``key=value`` strings (typed as
     ``--config.key=value``); image_size: (W, H) network input (default: the config's). ``steps``: total
-    optimiser steps, split evenly over ``epochs`` epochs, the first half phase 1 and the rest
-    phase 2 (default: the config's own epochs). Each epoch ends with odometry on the training
-    sequences, which picks the ``simple_mono_vo`` and ``raumvo`` checkpoints. A finished run
-    with the same config in ``workdir`` is reused as it is (``train`` resumes).
+    optimiser steps, split evenly over ``epochs`` epochs, epochs ``0 .. phase2_epoch - 1`` phase 1
+    (default ``epochs // 2``: the first half) and the rest phase 2 (default: the config's own
+    epochs). The odometry on the training sequences after an epoch (every ``eval.every``
+    epochs and after the last) picks the ``simple_mono_vo`` and ``raumvo`` checkpoints. A
+    finished run with the same config in ``workdir`` is reused as it is (``train`` resumes).
     """
     from raumvo_jax import configs
 
@@ -139,7 +140,11 @@ def train_small(root, workdir, train_names, config, *, overrides=(), image_size=
     if steps is not None:
         if epochs < 2:
             raise ValueError(f"train_small: 'epochs' must be >= 2 (one per phase), got {epochs}")
+        phase2_epoch = int(epochs) // 2 if phase2_epoch is None else int(phase2_epoch)
+        if not 1 <= phase2_epoch < epochs:
+            raise ValueError(f"train_small: 'phase2_epoch' must be in [1, {epochs - 1}] (an epoch of each phase), "
+                             f"got {phase2_epoch}")
         per_epoch = max(1, -(-int(steps) // int(epochs)))
         config.train.update(samples_per_epoch=per_epoch * config.train.batch_size,
-                            max_epochs=int(epochs), phase2_mode="epoch", phase2_epoch=int(epochs) // 2)
+                            max_epochs=int(epochs), phase2_mode="epoch", phase2_epoch=phase2_epoch)
     return train_evaluated(config, str(root), str(workdir), progress=progress)

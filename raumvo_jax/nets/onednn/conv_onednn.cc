@@ -21,7 +21,11 @@
 // (tests/test_nets_conv.py's tiny network, "double free or corruption"; fine with one thread),
 // so it must not be used.
 // A plan (primitive + reorders) is cached per kind, shape and attributes: creating one costs more
-// than a small convolution. oneDNN's threads follow OpenMP (OMP_NUM_THREADS, else the CPUs of the
+// than a small convolution. One convolution runs at a time (run_mutex): XLA's CPU runtime runs
+// independent custom calls concurrently (the depth and the pose network of a training step), and
+// oneDNN's primitives share the library's scratchpad unless oneDNN was built for concurrent
+// execution (DNNL_ENABLE_CONCURRENT_EXEC, off in the wheels); each convolution still uses every
+// OpenMP thread. oneDNN's threads follow OpenMP (OMP_NUM_THREADS, else the CPUs of the
 // process's affinity mask).
 
 #include <array>
@@ -60,6 +64,7 @@ dnnl::engine& Engine() {
 
 std::mutex cache_mutex;
 std::map<Key, std::shared_ptr<const Plan>> cache;
+std::mutex run_mutex;
 
 std::shared_ptr<const Plan> MakePlan(const Key& key) {
   const auto [kind, n, h, w, ci, ho, wo, co, kh, kw, sh, sw, pt, pb, pl, pr] = key;
@@ -135,6 +140,7 @@ ffi::Error Run(Kind kind, ffi::Span<const int64_t> xd, ffi::Span<const int64_t> 
       if (it == cache.end()) it = cache.emplace(key, MakePlan(key)).first;
       plan = it->second;
     }
+    std::lock_guard<std::mutex> running(run_mutex);
     dnnl::engine& engine = Engine();
     dnnl::stream stream(engine);
     void* data[3] = {in0, in1, out};
