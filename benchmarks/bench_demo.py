@@ -117,8 +117,8 @@ def run_cold(demo_args: list[str], keep: bool, source: str | None = None) -> dic
     result_path = scratch / "result.json"
     load_before = os.getloadavg()
     started = time.perf_counter()
-    cmd = [sys.executable, "-c", _CHILD.format(source=source or ""), str(result_path), "--out", str(scratch / "out"), "--no-progress",
-           *demo_args]
+    cmd = [sys.executable, "-c", _CHILD.format(source=source or ""), str(result_path), "--out", str(scratch / "out"),
+           "--no-progress", *demo_args]
     subprocess.run(cmd, env=env, check=True, cwd=scratch)
     wall = time.perf_counter() - started
     result = json.loads(result_path.read_text())

@@ -42,7 +42,7 @@ DEMO = {
     "seed": 0,
     "image_size": (192, 64),
     "train_sequences": [0, 1],
-    "frames": 60,              # per training sequence (40 phase-1 steps of batch 4 see each triplet ~1.4 times)
+    "frames": 60,              # per training sequence (30 phase-1 steps of batch 4 see each triplet once)
     # The test sequence: world seed 0's sequence 13 ("noloop" route) at 200 frames drives 178 m
     # at 3.3-15 m/s (no stop) with a 90 deg turn (frames 40-70) and the start of a second one at
     # its end: 100 m segments exist, so t_err and r_err are numbers (tests/test_demo.py checks it).
@@ -51,7 +51,7 @@ DEMO = {
     "matcher": "sift",
     "train_config": "cpu_small",
     "train_minutes": 1.5,
-    "seconds_per_step": 1.5,   # the mean of 2/3 phase-1 and 1/3 phase-2 steps at 192x64, batch 4, 2 cores
+    "seconds_per_step": 2.0,   # the mean of 2/3 phase-1 and 1/3 phase-2 steps at 192x64, batch 4, 2 cores
     # Three epochs: two of phase 1, one of phase 2; the odometry on the training sequences after
     # each phase (eval.every=2: after epochs 1 and 2) picks the two checkpoints.
     "epochs": 3,

@@ -124,7 +124,7 @@ def test_tiny_demo_writes_the_strip_at_three_frame_heights(tiny_demo):
 def test_tiny_demos_epoch_records_hold_the_depth_errors(tiny_demo):
     out, _ = tiny_demo
     epochs = [json.loads(x) for x in (out / "checkpoint" / "metrics_epochs.jsonl").read_text().splitlines()]
-    assert len(epochs) == 4
+    assert len(epochs) == TINY["epochs"] == 3  # two of phase 1, one of phase 2 (the smoke config evaluates each)
     for record in epochs:
         depth = record["eval"]["depth"]
         assert set(depth) == {"median", "sequence_median", "sequences"}

@@ -289,7 +289,8 @@ def test_auto_picks_onednn_where_it_runs(onednn):
     assert [net.conv for net in make_models({"conv_backend": "auto"})] == [OneDNNConv, OneDNNConv]
     from raumvo_jax import configs
 
-    assert configs.load("paper").model.conv_backend == "auto"  # the packaged configs' default
+    config = configs.load("paper", ["model.conv_backend=auto"])  # a config key like the others
+    assert choose_conv_backend(config.model)[0] == "onednn"
 
 
 def test_auto_falls_back_to_xla_and_says_why(monkeypatch):

@@ -54,7 +54,7 @@ def choose_conv_backend(model_config: dict) -> tuple[str, str]:
     "xla" (a plain dict without the key): ``flax.linen.Conv`` as it is. "onednn": the CPU plugin
     :mod:`raumvo_jax.nets.onednn`, whose custom calls are built now (cached, once per
     machine), so that a missing oneDNN or compiler is one clear ValueError before any work
-    starts; it needs ``model.dtype`` float32. "auto" (the packaged configs' default): "onednn"
+    starts; it needs ``model.dtype`` float32. "auto": "onednn"
     where it can run (float32, JAX's default backend the CPU, oneDNN's library and a C++
     compiler present), else "xla"; ``why`` says which and why, in one line for the run's log.
     """
@@ -69,7 +69,8 @@ def choose_conv_backend(model_config: dict) -> tuple[str, str]:
         raise ValueError(f"config model.conv_backend='onednn' needs model.dtype 'float32', "
                          f"got {model_config.get('dtype')!r}")
     if name == "auto" and not float32:
-        return "xla", f"model.conv_backend='auto': oneDNN's convolutions need float32, model.dtype is {model_config.get('dtype')!r}"
+        dtype = model_config.get("dtype")
+        return "xla", f"model.conv_backend='auto': oneDNN's convolutions need float32, model.dtype is {dtype!r}"
     if name == "auto" and jax.default_backend() != "cpu":
         return "xla", f"model.conv_backend='auto': XLA's convolutions on {jax.default_backend()}"
     from raumvo_jax.nets import onednn  # the plugin: imported only when it may be chosen
@@ -78,7 +79,8 @@ def choose_conv_backend(model_config: dict) -> tuple[str, str]:
         onednn.register()
     except onednn.OneDNNUnavailable as exc:
         if name == "auto":
-            return "xla", f"model.conv_backend='auto': XLA's convolutions, oneDNN's cannot run here ({str(exc).splitlines()[0]})"
+            reason = str(exc).splitlines()[0]
+            return "xla", f"model.conv_backend='auto': XLA's convolutions, oneDNN's cannot run here ({reason})"
         raise ValueError(f"config model.conv_backend={name!r}: {exc}") from exc
     return "onednn", f"model.conv_backend={name!r}: oneDNN's convolutions on the CPU"
 
