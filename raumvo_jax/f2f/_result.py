@@ -16,10 +16,13 @@ __all__ = ["F2FResult"]
 # Rounding floors of the moments, in units of eps * (total weight). The computed
 # eigenvalues of a moment that is exactly zero (M(R) of a noise-free pure rotation) or
 # exactly singular (A of a plane) come out within about 1 eps * total weight of zero
-# (measured: docs/notes/issue-17-f2f.md): ZERO_FLOOR, with a margin, tells "exactly zero"
-# (it must stay below the smallest noise eigenvalues: 1 px noise gives about 20 eps in
-# float32). A translation direction whose eigenvalue gap is k times the rounding error
-# is uncertain by about 1/k radians: DIRECTION_FLOOR = 64 keeps that below 1 degree.
+# (measured: docs/notes/issue-17-f2f.md): ZERO_FLOOR, with a margin, tells "exactly zero".
+# It is applied to the moment of whitened bearings (:func:`_conditioned_spectrum`), whose
+# small eigenvalues are not crushed by a narrow field of view: real sub-pixel matches of
+# a near-pure rotation sit only a few eps above zero in A itself, tens to hundreds above it
+# once whitened (docs/notes/issue-23-f2f-flags.md). A translation direction whose
+# eigenvalue gap is k times the rounding error is uncertain by about 1/k radians:
+# DIRECTION_FLOOR = 64 keeps that below 1 degree.
 ZERO_FLOOR = 8.0
 DIRECTION_FLOOR = 64.0
 
@@ -96,9 +99,11 @@ def pair_result(fa, fb, A_final, w_final, R, t, ok, steps, *, num_valid, start_f
     # two motions fit exactly and neither is flagged. In a degenerate scene this
     # replaces LM's convergence flag (on a pure rotation its translation coordinates
     # have no curvature and may wander until max_steps).
+    # Whether A has three zero eigenvalues is asked of the whitened bearings' moment: the
+    # rank is the same, but the rounding error is no longer of the order of the signal.
     unit = jnp.finfo(dtype).eps * jax.lax.stop_gradient(jnp.sum(w_final))
     a = jnp.maximum(jnp.linalg.eigvalsh(jax.lax.stop_gradient(A_final)), 0.0)
-    degenerate = a[2] <= ZERO_FLOOR * unit
+    degenerate = _conditioned_spectrum(fa, fb, w_final)[2] <= ZERO_FLOOR * unit
     pure_rotation = jnp.trace(jax.lax.stop_gradient(M)) <= 4.0 * jnp.sum(a[:3]) + ZERO_FLOOR * unit
     # The translation needs lam_mid above the rounding floor: below it the direction
     # of the smallest eigenvector is rounding noise (DIRECTION_FLOOR).
@@ -142,3 +147,32 @@ def pair_result(fa, fb, A_final, w_final, R, t, ok, steps, *, num_valid, start_f
         translation_valid=translation_valid,
         num_valid=num_valid,
     )
+
+
+def _whiten(bearings, weights):
+    """(N, 3) unit bearings -> (N, 3) unit bearings ``C^{-1/2} f / |C^{-1/2} f|``, C their weighted second moment.
+
+    For a camera's narrow field of view this is Hartley's normalisation of the image
+    coordinates (the spread across the image scaled up to that along the axis), written
+    without dividing by ``f_z``, so bearings of any direction are fine. A linear map of
+    each view's bearings and a positive scale of each match leave the rank of the epipolar
+    moment unchanged. C's eigenvalues are floored at a small fraction of its largest
+    (bearings on one plane through the centre: rank-deficient A anyway).
+    """
+    C = jnp.einsum("n,ni,nj->ij", weights, bearings, bearings) / jnp.maximum(jnp.sum(weights), jnp.finfo(bearings.dtype).tiny)
+    lam, V = jnp.linalg.eigh(C)
+    lam = jnp.maximum(lam, jnp.finfo(bearings.dtype).eps * jnp.maximum(lam[-1], jnp.finfo(bearings.dtype).tiny))
+    whitened = bearings @ (V / jnp.sqrt(lam)[None, :])
+    norm = jnp.linalg.norm(whitened, axis=-1, keepdims=True)
+    return whitened / jnp.where(norm > 0, norm, 1.0)
+
+
+def _conditioned_spectrum(fa, fb, weights):
+    """Eigenvalues (9,), ascending, of the epipolar moment of the whitened bearings (no gradient).
+
+    fa, fb: (N, 3) unit bearings (zero rows for invalid matches, which have weight 0);
+    weights: (N,). Their sum is the moment's trace, as for ``A`` itself.
+    """
+    fa, fb, weights = (jax.lax.stop_gradient(x) for x in (fa, fb, weights))
+    moment = _cost.epipolar_moment(_whiten(fa, weights), _whiten(fb, weights), weights)
+    return jnp.linalg.eigvalsh(moment)
