@@ -204,3 +204,16 @@ def test_evaluate_imports_no_jax_and_forked_plots_match(folders):
     for rel in ["metrics.json", "metrics.md", "trajectories/04.txt", "trajectories/09.tum",
                 *(f"plots/{n}_{kind}.png" for n in ("04", "09") for kind in ("trajectory", "segment_errors", "rotation_errors"))]:
         assert (tmp_path / "fresh" / rel).read_bytes() == (tmp_path / "here" / rel).read_bytes(), rel
+
+
+def test_every_public_eval_name_resolves_from_its_home():
+    """raumvo_jax.eval imports lazily from a name -> submodule table: each name must live there."""
+    import importlib
+
+    import raumvo_jax.eval as ev
+
+    for name, home in ev._HOMES.items():
+        module = importlib.import_module(f"raumvo_jax.eval.{home}")
+        assert name in vars(module), (name, home)
+        assert getattr(ev, name) is vars(module)[name]
+    assert sorted(ev.__all__) == sorted(ev._HOMES) and set(ev.__all__) <= set(dir(ev))
