@@ -7,7 +7,7 @@ in a temporary folder (``--keep`` leaves it). The child wraps the demo's stage f
 the training loop's pieces (no code of the project changes) and books each call's wall
 seconds (``perf_counter``), CPU seconds (user + sys of the process and of its finished
 children, e.g. the C++ compiler of the oneDNN build) and the JAX compile seconds spent inside
-it (tracing, lowering and XLA's compile, from ``jax.monitoring``):
+it (tracing, lowering and XLA's compile, wall seconds, from ``jax.monitoring``):
 
     render, match            the demo's stages 1-2 (the synthetic world, SIFT matches)
     setup                    train() before the first step: configs, data, the model's init
@@ -137,7 +137,7 @@ def run_cold(demo_args: list[str], keep: bool, source: str | None = None) -> dic
 
 def table(result: dict) -> str:
     rows = result["rows"]
-    lines = ["| stage | wall s | CPU s | of which JAX compile s (programs) |", "|---|---:|---:|---:|"]
+    lines = ["| stage | wall s | CPU s | of which JAX compile, wall s (programs) |", "|---|---:|---:|---:|"]
     for key in ("start-up",) + ORDER:
         row = result["startup"] if key == "start-up" else rows.get(key)
         if row is None:
