@@ -685,16 +685,13 @@ def test_eigenvalue_ratio_matches_float64_reference():
 def test_flags_narrow_view_near_pure_rotation_float32():
     """Sub-pixel matches in a narrow view of a forward drive (a 100x40 px window at f = 360 px,
     0.8 m at 5-60 m): A's third eigenvalue is only a few float32 eps of the total weight, which
-    the degeneracy test must not take for an exact zero (it did: 3 of 32 pairs valid). The rotation
-    is as good as float64's; the translation may be below float32's resolution."""
-    sc = make_two_view_scenes(32, 256, rng=np.random.default_rng(5), width=100, height=40, focal=360.0, motion="car",
-                              max_angle_deg=1.0, translation_norm=0.8, min_depth=5.0, max_depth=60.0, noise_px=0.2)
-    errors = {}
-    for dtype in (jnp.float32, jnp.float64):
-        cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-        fa = f2f.bearings_from_matches(cast(sc.keypoints_a), cast(sc.K))
-        fb = f2f.bearings_from_matches(cast(sc.keypoints_b), cast(sc.K))
-        res = jax.device_get(f2f.solve_f2f(fa, fb, cast(np.broadcast_to(np.eye(3), (32, 3, 3))), adjoint="stop", max_steps=20))
+    the degeneracy test must not take for an exact zero (before the whitened test: 0 of 8 pairs
+    valid). The rotation is as good as float64's; the translation may be below float32's resolution."""
+    scene = dict(width=100, height=40, focal=360.0, motion="car", max_angle_deg=1.0, translation_norm=0.8,
+                 min_depth=5.0, max_depth=60.0, noise_px=0.2)
+    errors = []
+    for dtype in (np.float32, np.float64):
+        sc, res = _flag_case(dtype, 5, **scene)
         assert np.all(res.rotation_valid), (dtype, res.rotation_valid)
-        errors[dtype] = rotation_error_deg(np.asarray(res.rotation, np.float64), sc.R_a_b)
-    assert np.all(np.abs(errors[jnp.float32] - errors[jnp.float64]) < 0.02), (errors[jnp.float32], errors[jnp.float64])
+        errors.append(rotation_error_deg(np.asarray(res.rotation, np.float64), sc.R_a_b))
+    assert np.all(np.abs(errors[0] - errors[1]) < 0.02), errors
