@@ -21,7 +21,11 @@
 // (tests/test_nets_conv.py's tiny network, "double free or corruption"; fine with one thread),
 // so it must not be used.
 // A plan (primitive + reorders) is cached per kind, shape and attributes: creating one costs more
-// than a small convolution. oneDNN's threads follow OpenMP (OMP_NUM_THREADS, else the CPUs of the
+// than a small convolution. Every primitive takes its scratchpad from the caller
+// (scratchpad_mode::user), one per execution: with the library's scratchpad, which the wheels
+// keep per thread, a primitive created on one of XLA's threads and run on another wrote past
+// that thread's buffer (gemm_convolution_bwd_weights' im2col: a SIGSEGV in memset, or heap
+// corruption, in the demo's training step; docs/notes/issue-25-onednn.md). oneDNN's threads follow OpenMP (OMP_NUM_THREADS, else the CPUs of the
 // process's affinity mask).
 
 #include <array>
@@ -48,10 +52,18 @@ using Key = std::tuple<int64_t, int64_t, int64_t, int64_t, int64_t, int64_t, int
 // Two inputs and one output, each with the caller's layout (user) and the primitive's.
 struct Plan {
   dnnl::primitive primitive;
+  dnnl::memory::desc scratchpad;  // the primitive's (empty: none)
   std::array<int, 3> args;  // DNNL_ARG_* of input 0, input 1, output
   std::array<dnnl::memory::desc, 3> user, internal;
   std::array<dnnl::reorder, 3> reorder;  // user -> internal for inputs, internal -> user for the output
+  std::array<dnnl::memory::desc, 3> reorder_scratchpad;
 };
+
+dnnl::primitive_attr UserScratchpad() {
+  dnnl::primitive_attr attr;
+  attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+  return attr;
+}
 
 dnnl::engine& Engine() {
   static dnnl::engine engine(dnnl::engine::kind::cpu, 0);
@@ -77,35 +89,41 @@ std::shared_ptr<const Plan> MakePlan(const Key& key) {
   const dnnl::memory::desc x_any = plain_data ? x_user : dnnl::memory::desc(x_dims, dt::f32, tag::any);
   const dnnl::memory::desc y_any = plain_data ? y_user : dnnl::memory::desc(y_dims, dt::f32, tag::any);
   const dnnl::engine& e = Engine();
+  const dnnl::primitive_attr attr = UserScratchpad();
   // The gradients' primitives need the forward one as a hint (for their layout choice).
   const dnnl::convolution_forward::primitive_desc fwd(e, dnnl::prop_kind::forward_training,
                                                       dnnl::algorithm::convolution_direct, x_any, w_any, y_any,
-                                                      strides, pad_l, pad_r);
+                                                      strides, pad_l, pad_r, attr);
   auto plan = std::make_shared<Plan>();
   if (kind == kForward) {
     plan->primitive = dnnl::convolution_forward(fwd);
+    plan->scratchpad = fwd.scratchpad_desc();
     plan->args = {DNNL_ARG_SRC, DNNL_ARG_WEIGHTS, DNNL_ARG_DST};
     plan->user = {x_user, w_user, y_user};
     plan->internal = {fwd.src_desc(), fwd.weights_desc(), fwd.dst_desc()};
   } else if (kind == kInputGrad) {
     const dnnl::convolution_backward_data::primitive_desc pd(e, dnnl::algorithm::convolution_direct, x_any, w_any,
-                                                             y_any, strides, pad_l, pad_r, fwd);
+                                                             y_any, strides, pad_l, pad_r, fwd, attr);
     plan->primitive = dnnl::convolution_backward_data(pd);
+    plan->scratchpad = pd.scratchpad_desc();
     plan->args = {DNNL_ARG_DIFF_DST, DNNL_ARG_WEIGHTS, DNNL_ARG_DIFF_SRC};
     plan->user = {y_user, w_user, x_user};
     plan->internal = {pd.diff_dst_desc(), pd.weights_desc(), pd.diff_src_desc()};
   } else {
     const dnnl::convolution_backward_weights::primitive_desc pd(e, dnnl::algorithm::convolution_direct, x_any,
-                                                                w_any, y_any, strides, pad_l, pad_r, fwd);
+                                                                w_any, y_any, strides, pad_l, pad_r, fwd, attr);
     plan->primitive = dnnl::convolution_backward_weights(pd);
+    plan->scratchpad = pd.scratchpad_desc();
     plan->args = {DNNL_ARG_SRC, DNNL_ARG_DIFF_DST, DNNL_ARG_DIFF_WEIGHTS};
     plan->user = {x_user, y_user, w_user};
     plan->internal = {pd.src_desc(), pd.diff_dst_desc(), pd.diff_weights_desc()};
   }
   for (int i = 0; i < 3; ++i) {
     if (plan->internal[i] == plan->user[i]) continue;
-    plan->reorder[i] = i < 2 ? dnnl::reorder(dnnl::reorder::primitive_desc(e, plan->user[i], e, plan->internal[i]))
-                             : dnnl::reorder(dnnl::reorder::primitive_desc(e, plan->internal[i], e, plan->user[i]));
+    const dnnl::reorder::primitive_desc pd = i < 2 ? dnnl::reorder::primitive_desc(e, plan->user[i], e, plan->internal[i], attr)
+                                                   : dnnl::reorder::primitive_desc(e, plan->internal[i], e, plan->user[i], attr);
+    plan->reorder[i] = dnnl::reorder(pd);
+    plan->reorder_scratchpad[i] = pd.scratchpad_desc();
   }
   return plan;
 }
@@ -139,14 +157,21 @@ ffi::Error Run(Kind kind, ffi::Span<const int64_t> xd, ffi::Span<const int64_t> 
     dnnl::stream stream(engine);
     void* data[3] = {in0, in1, out};
     std::array<dnnl::memory, 3> user, internal;
+    const auto reorder = [&](int i, const dnnl::memory& from, const dnnl::memory& to) {
+      plan->reorder[i].execute(stream, {{DNNL_ARG_FROM, from}, {DNNL_ARG_TO, to},
+                                        {DNNL_ARG_SCRATCHPAD, dnnl::memory(plan->reorder_scratchpad[i], engine)}});
+    };
     for (int i = 0; i < 3; ++i) {
       user[i] = dnnl::memory(plan->user[i], engine, data[i]);
       internal[i] = plan->reorder[i] ? dnnl::memory(plan->internal[i], engine) : user[i];
-      if (i < 2 && plan->reorder[i]) plan->reorder[i].execute(stream, user[i], internal[i]);
+      if (i < 2 && plan->reorder[i]) reorder(i, user[i], internal[i]);
     }
+    // Allocated here, per execution: nothing of a primitive's working memory is shared between
+    // the threads XLA runs the custom calls on.
+    const dnnl::memory scratchpad(plan->scratchpad, engine);
     plan->primitive.execute(stream, {{plan->args[0], internal[0]}, {plan->args[1], internal[1]},
-                                     {plan->args[2], internal[2]}});
-    if (plan->reorder[2]) plan->reorder[2].execute(stream, internal[2], user[2]);
+                                     {plan->args[2], internal[2]}, {DNNL_ARG_SCRATCHPAD, scratchpad}});
+    if (plan->reorder[2]) reorder(2, internal[2], user[2]);
     stream.wait();
   } catch (const dnnl::error& e) {
     return ffi::Error::Internal(std::string("conv_onednn: oneDNN: ") + e.what());
