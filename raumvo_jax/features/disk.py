@@ -39,7 +39,7 @@ float32 (the reference is NCHW; the converter transposes kernels OIHW -> HWIO). 
 from __future__ import annotations
 
 import functools
-from typing import Mapping, NamedTuple
+from typing import Callable, Mapping, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -50,7 +50,7 @@ from raumvo_jax.features.convert import _check, _f32
 from raumvo_jax.features.superpoint import _normalize  # torch's F.normalize
 
 __all__ = ["DISK", "DiskFeatures", "disk_variables", "load_disk_variables", "disk_state_dict_shapes", "detect_disk",
-           "strict_maxima", "select_keypoints", "subpixel_offsets", "WEIGHTS", "DIVISOR"]
+           "strict_maxima", "select_keypoints", "subpixel_offsets", "sparse_conv", "WEIGHTS", "DIVISOR"]
 
 WEIGHTS = ("disk+lightglue", "disk-depth-save.pth")  # (matcher, filename) in raumvo_jax.features.weights
 DIVISOR = 16  # 2 ** (number of up blocks): H and W of the U-Net input must be multiples of it
@@ -122,36 +122,67 @@ class _PReLU(nn.Module):
         return jnp.where(x >= 0, x, alpha.astype(x.dtype)[None, None, None, :] * x)
 
 
+class _Conv(nn.Module):
+    """``flax.linen.Conv`` ('same' zero padding, stride 1, the same parameters ``kernel`` (k, k, Ci, Co)
+    and ``bias`` (Co,)) whose call may compute only some output channels, with a pluggable
+    ``conv_general_dilated`` (``lax.conv_general_dilated``'s signature, e.g. the oneDNN plugin's)."""
+
+    features: int
+    kernel_size: int
+    conv_general_dilated: Callable = jax.lax.conv_general_dilated
+
+    @nn.compact
+    def __call__(self, x, channels: slice = slice(None)):
+        k = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        kernel, bias = jnp.asarray(kernel[..., channels], x.dtype), jnp.asarray(bias[channels], x.dtype)
+        pad = k // 2
+        y = self.conv_general_dilated(x, kernel, (1, 1), ((pad, pad), (pad, pad)),
+                                      dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=jax.lax.Precision.HIGHEST)
+        return y + bias[None, None, None, :]
+
+
 class _Block(nn.Module):
-    """[InstanceNorm -> PReLU ->] 5x5 conv ('same' padding), the reference's ``Conv`` block."""
+    """[InstanceNorm -> PReLU ->] 5x5 conv ('same' padding), the reference's ``Conv`` block.
+
+    ``__call__(x, channels, with_input)``: the conv's output channels ``channels`` only; with
+    ``with_input``, ``(gated, output)``: also the gated input the conv reads (for :func:`sparse_conv`).
+    """
 
     features: int
     kernel_size: int
     norm_and_gate: bool = True
+    conv_general_dilated: Callable = jax.lax.conv_general_dilated
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, channels: slice = slice(None), with_input: bool = False):
         if self.norm_and_gate:
             x = _PReLU(x.shape[-1], name="prelu")(_instance_norm(x))
-        pad = self.kernel_size // 2
-        return nn.Conv(self.features, (self.kernel_size, self.kernel_size), padding=((pad, pad), (pad, pad)),
-                       precision=jax.lax.Precision.HIGHEST, name="conv")(x)
+        y = _Conv(self.features, self.kernel_size, self.conv_general_dilated, name="conv")(x, channels)
+        return (x, y) if with_input else y
 
 
 class DISK(nn.Module):
     """The DISK U-Net (module docstring).
 
-    ``apply(variables, images)`` with images (B, H, W, 3) float32 RGB in [0, 1], H and W multiples
-    of 16; returns ``(heatmap (B, H, W), descriptors (B, H, W, desc_dim))``, the descriptors not
-    normalised. Parameter names: ``path_down_i`` / ``path_up_j``, each ``{prelu: {alpha}, conv:
-    {kernel, bias}}`` (``path_down_0`` has no ``prelu``).
+    ``apply(variables, images)`` with images (B, H, W, 3) RGB in [0, 1] (float32; float64 for
+    reference checks), H and W multiples of 16; returns ``(heatmap (B, H, W), descriptors (B, H, W,
+    desc_dim))``, the descriptors not normalised. ``apply(variables, images, dense=False)`` returns
+    ``(heatmap, gated (B, H, W, C))`` instead: the input of the last convolution, from which
+    :func:`sparse_conv` computes the descriptors at the keypoints only (the last convolution's
+    descriptor channels at every pixel are about 80 % of the network's arithmetic at 640x192).
+    Parameter names: ``path_down_i`` / ``path_up_j``, each ``{prelu: {alpha}, conv: {kernel, bias}}``
+    (``path_down_0`` has no ``prelu``). ``conv_general_dilated``: the convolution
+    (``lax.conv_general_dilated`` by default; the oneDNN plugin's for float32 on CPU).
     """
 
     desc_dim: int = 128
     kernel_size: int = 5
+    conv_general_dilated: Callable = jax.lax.conv_general_dilated
 
     @nn.compact
-    def __call__(self, images):
+    def __call__(self, images, dense: bool = True):
         if images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"DISK: 'images' must be (B, H, W, 3) RGB, got {tuple(images.shape)}")
         if images.shape[1] % DIVISOR or images.shape[2] % DIVISOR:
@@ -159,15 +190,38 @@ class DISK(nn.Module):
                              f"{tuple(images.shape[1:3])} (detect_disk pads them)")
         if self.kernel_size % 2 != 1:
             raise ValueError(f"DISK: kernel_size must be odd, got {self.kernel_size}")
+        conv = self.conv_general_dilated
         features = [images]
         for i, c in enumerate(_DOWN):
             x = features[-1] if i == 0 else _avg_pool2(features[-1])
-            features.append(_Block(c, self.kernel_size, norm_and_gate=i > 0, name=f"path_down_{i}")(x))
+            features.append(_Block(c, self.kernel_size, i > 0, conv, name=f"path_down_{i}")(x))
         x = features[-1]
+        last = len(_UP)
         for j, (c, skip) in enumerate(zip((*_UP, self.desc_dim + 1), features[-2::-1])):
             x = jnp.concatenate([_upsample2(x), skip], axis=-1)
-            x = _Block(c, self.kernel_size, name=f"path_up_{j}")(x)
+            block = _Block(c, self.kernel_size, conv_general_dilated=conv, name=f"path_up_{j}")
+            if j == last and not dense:
+                gated, heatmap = block(x, slice(self.desc_dim, self.desc_dim + 1), with_input=True)
+                return heatmap[..., 0], gated
+            x = block(x)
         return x[..., self.desc_dim], x[..., : self.desc_dim]
+
+
+def sparse_conv(gated, kernel, bias, rows, cols):
+    """A 'same'-padded k x k convolution evaluated at some pixels only.
+
+    gated: (H, W, Ci) input; kernel (k, k, Ci, Co) HWIO; bias (Co,); rows, cols: (K,) int pixel
+    indices. Returns (K, Co): at each pixel, the sum over its k x k window (zeros outside the map)
+    of input times kernel, plus bias: what the dense convolution gives there, to float32 rounding.
+    """
+    k = kernel.shape[0]
+    pad = k // 2
+    padded = jnp.pad(gated, ((pad, pad), (pad, pad), (0, 0)))
+    dy, dx = jnp.meshgrid(jnp.arange(k), jnp.arange(k), indexing="ij")
+    patches = padded[rows[:, None, None] + dy[None], cols[:, None, None] + dx[None]]  # (K, k, k, Ci)
+    out = jnp.dot(patches.reshape(rows.shape[0], -1), kernel.reshape(-1, kernel.shape[-1]).astype(gated.dtype),
+                  precision=jax.lax.Precision.HIGHEST)
+    return out + bias.astype(gated.dtype)[None, :]
 
 
 def disk_state_dict_shapes(desc_dim: int = 128, kernel_size: int = 5) -> dict[str, tuple[int, ...]]:
@@ -311,8 +365,8 @@ def _detect(variables, image, score_threshold, model: DISK, max_keypoints: int, 
             subpixel: bool = False):
     h, w, _ = image.shape
     padded = jnp.pad(image, ((0, -h % DIVISOR), (0, -w % DIVISOR), (0, 0)))
-    heatmap, dense = model.apply(variables, padded[None])
-    heatmap, dense = heatmap[0, :h, :w], dense[0, :h, :w]
+    heatmap, gated = model.apply(variables, padded[None], dense=False)
+    heatmap = heatmap[0, :h, :w]
     candidates = strict_maxima(heatmap, nms_window) & (heatmap > score_threshold)
     index, mask = select_keypoints(heatmap, candidates, max_keypoints)
     rows, cols = index // w, index % w
@@ -321,7 +375,9 @@ def _detect(variables, image, score_threshold, model: DISK, max_keypoints: int, 
         keypoints = keypoints + subpixel_offsets(heatmap, rows, cols)
     keypoints = jnp.where(mask[:, None], keypoints, 0.0)
     scores = jnp.where(mask, heatmap[rows, cols], 0.0)
-    descriptors = jnp.where(mask[:, None], _normalize(dense[rows, cols]), 0.0)
+    head = variables["params"][f"path_up_{len(_UP)}"]["conv"]
+    dense = sparse_conv(gated[0], head["kernel"][..., :model.desc_dim], head["bias"][:model.desc_dim], rows, cols)
+    descriptors = jnp.where(mask[:, None], _normalize(dense), 0.0)
     return DiskFeatures(keypoints, scores, descriptors, mask)
 
 
