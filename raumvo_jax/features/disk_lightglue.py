@@ -23,7 +23,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from raumvo_jax.features import disk, lightglue
+from raumvo_jax.features import disk, lightglue, lightglue_adaptive
 from raumvo_jax.features._api import Features
 from raumvo_jax.features._image import as_rgb_float
 from raumvo_jax.features._types import Matches
@@ -31,6 +31,8 @@ from raumvo_jax.features._types import Matches
 __all__ = ["DiskLightGlueMatcher", "LIGHTGLUE_WEIGHTS"]
 
 LIGHTGLUE_WEIGHTS = ("disk+lightglue", "disk_lightglue.pth")  # (matcher, filename) in features.weights
+DEPTH_CONFIDENCE = -1.0  # LightGlue's early stopping: off (docs/notes/issue-24-match.md)
+WIDTH_CONFIDENCE = -1.0  # LightGlue's point pruning: off
 
 
 def _weights(path, default: tuple[str, str]) -> tuple[pathlib.Path, str]:
@@ -54,6 +56,10 @@ class DiskLightGlueMatcher:
       nms_window: side of DISK's strict-maximum window (kornia's default 5).
       score_threshold: DISK heatmap logits must be strictly above it (kornia's default 0).
       filter_threshold: LightGlue keeps mutual matches with a score above it (its default 0.1).
+      depth_confidence, width_confidence: LightGlue's early stopping and point pruning
+        (:mod:`raumvo_jax.features.lightglue_adaptive`; the reference's defaults 0.95 and 0.99);
+        -1 turns each off (both off: all layers on every point, one compiled program).
+      bucket: with pruning, the sets' lengths are multiples of it (one compiled program per length).
       subpixel: refine DISK's integer keypoints by a Newton step on its heatmap
         (:func:`raumvo_jax.features.disk.subpixel_offsets`) before LightGlue sees them. On by
         default: F2F's rotation from integer keypoints is limited by the pixel grid. ``False``
@@ -69,7 +75,9 @@ class DiskLightGlueMatcher:
     color = True
 
     def __init__(self, *, max_keypoints: int = 1024, nms_window: int = 5, score_threshold: float = 0.0,
-                 filter_threshold: float = 0.1, subpixel: bool = True, disk_weights=None, lightglue_weights=None):
+                 filter_threshold: float = 0.1, subpixel: bool = True, depth_confidence: float = DEPTH_CONFIDENCE,
+                 width_confidence: float = WIDTH_CONFIDENCE, bucket: int = 128, disk_weights=None,
+                 lightglue_weights=None):
         from raumvo_jax.features.torch_checkpoint import load_torch_checkpoint
 
         if int(max_keypoints) < 1:
@@ -81,12 +89,23 @@ class DiskLightGlueMatcher:
                              f"got {score_threshold} and {filter_threshold}")
         if not isinstance(subpixel, (bool, np.bool_)):
             raise ValueError(f"{self.name}: subpixel must be True or False, got {subpixel!r}")
+        for label, value in (("depth_confidence", depth_confidence), ("width_confidence", width_confidence)):
+            if not (value == -1 or 0.0 < float(value) < 1.0):
+                raise ValueError(f"{self.name}: {label} must be in (0, 1) or -1 (off), got {value}")
+        if int(bucket) < 1:
+            raise ValueError(f"{self.name}: bucket must be >= 1, got {bucket}")
         if not 0.0 <= float(filter_threshold) < 1.0:
             raise ValueError(f"{self.name}: filter_threshold must be in [0, 1), got {filter_threshold}")
         disk_path, disk_digest = _weights(disk_weights, disk.WEIGHTS)
         lg_path, lg_digest = _weights(lightglue_weights, LIGHTGLUE_WEIGHTS)
         self.disk_variables = disk.load_disk_variables(disk_path)
-        self.lightglue_variables = lightglue.lightglue_variables(load_torch_checkpoint(lg_path), source=str(lg_path))
+        lg_state = load_torch_checkpoint(lg_path)
+        self.lightglue_variables = lightglue.lightglue_variables(lg_state, source=str(lg_path))
+        self._adaptive = depth_confidence != -1 or width_confidence != -1
+        if self._adaptive:
+            state = {lightglue._LAYER.sub(lambda m: f"{m.group(2)}.{m.group(1)}.", str(k)): v for k, v in lg_state.items()}
+            layers = sum(1 for k in self.lightglue_variables["params"] if k.startswith("self_attn_"))
+            self._heads = lightglue_adaptive.adaptive_heads(state, layers, self.lightglue_variables)
         self.descriptor_dim = int(self.lightglue_variables["params"]["input_proj"]["kernel"].shape[0])
         self._settings = {
             "matcher": self.name,
@@ -98,6 +117,9 @@ class DiskLightGlueMatcher:
             "filter_threshold": float(filter_threshold),
             "subpixel": bool(subpixel),
         }
+        if self._adaptive:  # absent when off: caches made before these settings existed stay valid
+            self._settings.update(depth_confidence=float(depth_confidence), width_confidence=float(width_confidence),
+                                  bucket=int(bucket))
 
     @property
     def settings(self) -> dict[str, Any]:
@@ -133,11 +155,19 @@ class DiskLightGlueMatcher:
             if f.descriptors.ndim != 2 or f.descriptors.shape[1] != self.descriptor_dim:
                 raise ValueError(f"{self.name}: {label} has descriptors of shape {f.descriptors.shape}, "
                                  f"expected (N, {self.descriptor_dim}) (DISK features of this matcher)")
-        k = max(self._settings["max_keypoints"], features_a.num_keypoints, features_b.num_keypoints)
-        matches_a, scores_a = lightglue.match_lightglue(
-            self.lightglue_variables, *_padded(features_a, k), *_padded(features_b, k),
-            filter_threshold=self._settings["filter_threshold"])
-        matches_a, scores_a = jax.device_get((matches_a, scores_a))
+        s = self._settings
+        if self._adaptive:
+            matches_a, scores_a, _ = lightglue_adaptive.match_lightglue_adaptive(
+                self.lightglue_variables, self._heads, features_a.keypoints, features_a.descriptors,
+                features_a.num_keypoints, np.asarray(features_a.image_size, np.float32), features_b.keypoints,
+                features_b.descriptors, features_b.num_keypoints, np.asarray(features_b.image_size, np.float32),
+                filter_threshold=s["filter_threshold"], depth_confidence=s["depth_confidence"],
+                width_confidence=s["width_confidence"], bucket=s["bucket"])
+        else:
+            k = max(s["max_keypoints"], features_a.num_keypoints, features_b.num_keypoints)
+            matches_a, scores_a = jax.device_get(lightglue.match_lightglue(
+                self.lightglue_variables, *_padded(features_a, k), *_padded(features_b, k),
+                filter_threshold=s["filter_threshold"]))
         keep = np.nonzero(matches_a[:features_a.num_keypoints] >= 0)[0]
         return Matches(features_a.keypoints[keep].astype(np.float32),
                        features_b.keypoints[matches_a[keep]].astype(np.float32),

@@ -22,9 +22,10 @@ its DISK model (``disk_lightglue.pth``: 128-d DISK descriptors, 256-d states, 9 
   ``filter_threshold`` (0.1, the reference's). The score is the matching score the project stores
   as confidence, so the paper's 0.9 threshold applies downstream with its meaning.
 
-Adaptive depth and width (early stopping and point pruning) are not ported: the reference with
-``depth_confidence=-1, width_confidence=-1`` is reproduced, so one compiled program serves every
-pair of a given padded size.
+This module is LightGlue without adaptive depth and width (the reference with
+``depth_confidence=-1, width_confidence=-1``): one compiled program serves every pair of a given
+padded size. Early stopping and point pruning, the reference's defaults, are
+:mod:`raumvo_jax.features.lightglue_adaptive`.
 
 Layouts (reference -> here): ``nn.Linear`` weight (O, I) -> Dense kernel (I, O). Self attention's
 ``Wqkv`` output channel ``c = (h * head_dim + d) * 3 + j`` (``j``: 0 query, 1 key, 2 value), the
@@ -159,8 +160,12 @@ class CrossBlock(nn.Module):
         ffn = _MergeMLP(self.dim, name="ffn")
         qk0, qk1 = _heads(to_qk(x0), self.num_heads), _heads(to_qk(x1), self.num_heads)
         v0, v1 = _heads(to_v(x0), self.num_heads), _heads(to_v(x1), self.num_heads)
-        m0 = to_out(_merge_heads(_attention(qk0, qk1, v1, mask1)))
-        m1 = to_out(_merge_heads(_attention(qk1, qk0, v0, mask0)))
+        # one similarity (B, H, M, N), a softmax over each side (the reference's bidirectional attention)
+        sim = jnp.einsum("bhmc,bhnc->bhmn", qk0, qk1) / np.float32(qk0.shape[-1] ** 0.5)
+        attn01 = jax.nn.softmax(jnp.where(mask1[:, None, None, :], sim, _NEG), axis=-1)
+        attn10 = jax.nn.softmax(jnp.where(mask0[:, None, :, None], sim, _NEG), axis=-2)
+        m0 = to_out(_merge_heads(jnp.einsum("bhmn,bhnc->bhmc", attn01, v1)))
+        m1 = to_out(_merge_heads(jnp.einsum("bhmn,bhmc->bhnc", attn10, v0)))
         return (x0 + ffn(jnp.concatenate([x0, m0], axis=-1)),
                 x1 + ffn(jnp.concatenate([x1, m1], axis=-1)))
 
