@@ -382,7 +382,8 @@ def _detect(variables, image, score_threshold, model: DISK, max_keypoints: int, 
 
 
 def detect_disk(variables, image, max_keypoints: int, nms_window: int = 5, score_threshold: float = 0.0,
-                pad_if_not_divisible: bool = True, desc_dim: int = 128, subpixel: bool = False) -> DiskFeatures:
+                pad_if_not_divisible: bool = True, desc_dim: int = 128, subpixel: bool = False,
+                conv_general_dilated: Callable | None = None) -> DiskFeatures:
     """DISK keypoints of one image, padded to ``max_keypoints`` (module docstring).
 
     Args:
@@ -395,6 +396,8 @@ def detect_disk(variables, image, max_keypoints: int, nms_window: int = 5, score
         extractor sets it); when False such an image is refused.
       subpixel: refine the keypoints by :func:`subpixel_offsets` (not kornia's; off by default, so
         that the port gives the reference's integer keypoints).
+      conv_general_dilated: the U-Net's convolution (default ``lax.conv_general_dilated``; e.g. the
+        oneDNN plugin's ``conv_general_dilated_onednn``, float32 on CPU).
 
     Returns:
       :class:`DiskFeatures` with K entries: keypoints (K, 2) pixels (u, v) (integers unless
@@ -419,6 +422,7 @@ def detect_disk(variables, image, max_keypoints: int, nms_window: int = 5, score
     if not pad_if_not_divisible and (image.shape[0] % DIVISOR or image.shape[1] % DIVISOR):
         raise ValueError(f"detect_disk: image size {tuple(image.shape[:2])} is not a multiple of {DIVISOR} "
                          "and pad_if_not_divisible is False")
-    return _detect(variables, image.astype(jnp.float32), jnp.float32(score_threshold), DISK(desc_dim=desc_dim),
+    model = DISK(desc_dim=desc_dim, conv_general_dilated=conv_general_dilated or jax.lax.conv_general_dilated)
+    return _detect(variables, image.astype(jnp.float32), jnp.float32(score_threshold), model,
                    int(max_keypoints), int(nms_window), bool(subpixel))
 

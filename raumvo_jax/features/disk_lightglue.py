@@ -59,6 +59,8 @@ class DiskLightGlueMatcher:
       depth_confidence, width_confidence: LightGlue's early stopping and point pruning
         (:mod:`raumvo_jax.features.lightglue_adaptive`; the reference's defaults 0.95 and 0.99);
         -1 turns each off (both off: all layers on every point, one compiled program).
+      conv_backend: DISK's convolutions: ``"xla"`` (default) or ``"onednn"`` (the oneDNN plugin,
+        :mod:`raumvo_jax.nets.onednn`; needs the extra ``raumvo-jax[onednn]``).
       bucket: with pruning, the sets' lengths are multiples of it (one compiled program per length).
       subpixel: refine DISK's integer keypoints by a Newton step on its heatmap
         (:func:`raumvo_jax.features.disk.subpixel_offsets`) before LightGlue sees them. On by
@@ -76,7 +78,8 @@ class DiskLightGlueMatcher:
 
     def __init__(self, *, max_keypoints: int = 1024, nms_window: int = 5, score_threshold: float = 0.0,
                  filter_threshold: float = 0.1, subpixel: bool = True, depth_confidence: float = DEPTH_CONFIDENCE,
-                 width_confidence: float = WIDTH_CONFIDENCE, bucket: int = 128, disk_weights=None,
+                 width_confidence: float = WIDTH_CONFIDENCE, bucket: int = 128, conv_backend: str = "xla",
+                 disk_weights=None,
                  lightglue_weights=None):
         from raumvo_jax.features.torch_checkpoint import load_torch_checkpoint
 
@@ -92,6 +95,8 @@ class DiskLightGlueMatcher:
         for label, value in (("depth_confidence", depth_confidence), ("width_confidence", width_confidence)):
             if not (value == -1 or 0.0 < float(value) < 1.0):
                 raise ValueError(f"{self.name}: {label} must be in (0, 1) or -1 (off), got {value}")
+        if conv_backend not in ("xla", "onednn"):
+            raise ValueError(f"{self.name}: conv_backend must be 'xla' or 'onednn', got {conv_backend!r}")
         if int(bucket) < 1:
             raise ValueError(f"{self.name}: bucket must be >= 1, got {bucket}")
         if not 0.0 <= float(filter_threshold) < 1.0:
@@ -117,6 +122,12 @@ class DiskLightGlueMatcher:
             "filter_threshold": float(filter_threshold),
             "subpixel": bool(subpixel),
         }
+        self._conv = None
+        if conv_backend == "onednn":
+            from raumvo_jax.nets.onednn import conv_general_dilated_onednn
+
+            self._conv = conv_general_dilated_onednn
+            self._settings["conv_backend"] = conv_backend
         if self._adaptive:  # absent when off: caches made before these settings existed stay valid
             self._settings.update(depth_confidence=float(depth_confidence), width_confidence=float(width_confidence),
                                   bucket=int(bucket))
@@ -142,7 +153,7 @@ class DiskLightGlueMatcher:
         s = self._settings
         out = disk.detect_disk(self.disk_variables, rgb, s["max_keypoints"], nms_window=s["nms_window"],
                                score_threshold=s["score_threshold"], desc_dim=self.descriptor_dim,
-                               subpixel=s["subpixel"])
+                               subpixel=s["subpixel"], conv_general_dilated=self._conv)
         n = int(np.asarray(out.mask).sum())  # real keypoints come first
         return Features(np.asarray(out.keypoints[:n], np.float32), np.asarray(out.descriptors[:n], np.float32),
                         np.asarray(out.scores[:n], np.float32), size)
@@ -157,7 +168,7 @@ class DiskLightGlueMatcher:
                                  f"expected (N, {self.descriptor_dim}) (DISK features of this matcher)")
         s = self._settings
         if self._adaptive:
-            matches_a, scores_a, _ = lightglue_adaptive.match_lightglue_adaptive(
+            matches_a, scores_a, *_ = lightglue_adaptive.match_lightglue_adaptive(
                 self.lightglue_variables, self._heads, features_a.keypoints, features_a.descriptors,
                 features_a.num_keypoints, np.asarray(features_a.image_size, np.float32), features_b.keypoints,
                 features_b.descriptors, features_b.num_keypoints, np.asarray(features_b.image_size, np.float32),

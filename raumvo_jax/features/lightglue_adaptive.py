@@ -28,7 +28,7 @@ With both confidences at -1 (off) the result is LightGlue's full nine layers on 
 from __future__ import annotations
 
 import functools
-from typing import Mapping
+from typing import Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +37,19 @@ import numpy as np
 from raumvo_jax.features.lightglue import (CrossBlock, SelfBlock, log_double_softmax, mutual_filter,
                                            normalize_keypoints, rotary_angles)
 
-__all__ = ["adaptive_heads", "match_lightglue_adaptive", "confidence_thresholds", "bucket_length"]
+__all__ = ["adaptive_heads", "match_lightglue_adaptive", "AdaptiveMatches", "confidence_thresholds", "bucket_length"]
+
+
+class AdaptiveMatches(NamedTuple):
+    """matches_a (n_a,) int32 index into set b or -1; scores_a (n_a,) matching scores (0 where not a
+    mutual neighbour or pruned); layers: how many layers ran; kept_a (n_a,), kept_b (n_b,) bool:
+    the points not pruned."""
+
+    matches_a: np.ndarray
+    scores_a: np.ndarray
+    layers: int
+    kept_a: np.ndarray
+    kept_b: np.ndarray
 
 
 def confidence_thresholds(num_layers: int) -> np.ndarray:
@@ -138,8 +150,7 @@ def match_lightglue_adaptive(variables, heads, keypoints_a, descriptors_a, n_a: 
     variables: :func:`lightglue.lightglue_variables`; heads: :func:`adaptive_heads`.
     keypoints (K, 2) pixels (u, v) and descriptors (K, Din) of which the first ``n`` rows are real;
     size (2,) (W, H). ``depth_confidence`` / ``width_confidence`` <= 0 turn early stopping /
-    pruning off. Returns ``(matches_a (n_a,) int32 index into set b or -1, scores_a (n_a,),
-    stop: the number of layers run)``; a pruned point has no match and score 0.
+    pruning off. Returns :class:`AdaptiveMatches`; a pruned point has no match and score 0.
     """
     params = variables["params"]
     num_layers = sum(1 for k in params if k.startswith("self_attn_"))
@@ -174,7 +185,8 @@ def match_lightglue_adaptive(variables, heads, keypoints_a, descriptors_a, n_a: 
                 x0, ang0 = sets[0].compact([x0, ang0], new)
                 x1, ang1 = sets[1].compact([x1, ang1], new)
         if not (sets[0].live.any() and sets[1].live.any()):
-            return np.full(n_a, -1, np.int32), np.zeros(n_a, np.float32), i + 1
+            return AdaptiveMatches(np.full(n_a, -1, np.int32), np.zeros(n_a, np.float32), i + 1,
+                                   *(_kept(s_, n) for s_, n in zip(sets, (n_a, n_b))))
     m0, s0 = jax.device_get(_assign(heads["final_proj"][layer], heads["matchability"][layer], x0, x1,
                                     jnp.asarray(sets[0].live)[None], jnp.asarray(sets[1].live)[None],
                                     float(filter_threshold)))
@@ -183,4 +195,10 @@ def match_lightglue_adaptive(variables, heads, keypoints_a, descriptors_a, n_a: 
     hit = rows[m0[rows] >= 0]
     matches[sets[0].index[hit]] = sets[1].index[m0[hit]]
     scores[sets[0].index[rows]] = s0[rows]
-    return matches, scores, layer + 1
+    return AdaptiveMatches(matches, scores, layer + 1, *(_kept(s_, n) for s_, n in zip(sets, (n_a, n_b))))
+
+
+def _kept(s: _Set, n: int) -> np.ndarray:
+    kept = np.zeros(n, bool)
+    kept[s.index[s.live]] = True
+    return kept
