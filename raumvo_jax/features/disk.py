@@ -22,7 +22,9 @@ dict, converted by :func:`disk_variables`):
 - keypoints are integer pixels ``(u, v)`` = (column, row) with pixel centres at integers: kornia's
   convention and the project's (``geometry/camera.py``), so no shift is applied; scores are the
   heatmap values there; descriptors are the dense descriptors at the keypoint's pixel,
-  L2-normalised (``F.normalize``: ``x / max(|x|, 1e-12)``).
+  L2-normalised (``F.normalize``: ``x / max(|x|, 1e-12)``). Detection computes the last
+  convolution's descriptor channels at the kept keypoints only (:func:`sparse_conv`), the heatmap
+  channel at every pixel: the same values to float32 rounding, for about a fifth of the arithmetic.
 
 One addition that is not kornia's, off by default (``subpixel``): :func:`subpixel_offsets` moves
 each keypoint by one Newton step on the heatmap's 3x3 neighbourhood (the quadratic fit of Lowe's

@@ -7,7 +7,9 @@ cache (``raumvo weights fetch disk+lightglue``).
   maxima above ``score_threshold``, the strongest first at the cut, listed in raster order).
 - ``match`` pads both keypoint sets to ``max_keypoints`` (one compiled LightGlue program for every
   pair; larger sets, which a caller's own features may be, are padded to their size) and keeps
-  LightGlue's mutual matches with score > ``filter_threshold``. The confidence stored is
+  LightGlue's mutual matches with score > ``filter_threshold``; with early stopping or pruning on
+  (``depth_confidence`` / ``width_confidence``), :mod:`~raumvo_jax.features.lightglue_adaptive`
+  runs it with sets padded to multiples of ``bucket``. The confidence stored is
   LightGlue's matching score (the exp of the log double-softmax assignment, in (0, 1]), so the
   paper's 0.9 threshold keeps its meaning of "confident".
 - ``settings`` hold the weight files' names and sha256 digests and every detector/matcher setting,
