@@ -680,3 +680,18 @@ def test_eigenvalue_ratio_matches_float64_reference():
         sc, res = _flag_case(np.float64, seed, **scene)
         fa, fb = _bearings(sc)
         np.testing.assert_allclose(np.asarray(res.eigenvalue_ratio), _ratio_reference(fa, fb, res.rotation), rtol=1e-6, atol=1e-12)
+
+
+def test_flags_narrow_view_near_pure_rotation_float32():
+    """Sub-pixel matches in a narrow view of a forward drive (a 100x40 px window at f = 360 px,
+    0.8 m at 5-60 m): A's third eigenvalue is only a few float32 eps of the total weight, which
+    the degeneracy test must not take for an exact zero (before the whitened test: 0 of 8 pairs
+    valid). The rotation is as good as float64's; the translation may be below float32's resolution."""
+    scene = dict(width=100, height=40, focal=360.0, motion="car", max_angle_deg=1.0, translation_norm=0.8,
+                 min_depth=5.0, max_depth=60.0, noise_px=0.2)
+    errors = []
+    for dtype in (np.float32, np.float64):
+        sc, res = _flag_case(dtype, 5, **scene)
+        assert np.all(res.rotation_valid), (dtype, res.rotation_valid)
+        errors.append(rotation_error_deg(np.asarray(res.rotation, np.float64), sc.R_a_b))
+    assert np.all(np.abs(errors[0] - errors[1]) < 0.02), errors
