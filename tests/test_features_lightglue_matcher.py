@@ -50,6 +50,12 @@ def test_bad_settings_and_weight_paths_are_refused(tmp_path):
         get_matcher("disk+lightglue", filter_threshold=1.5)
     with pytest.raises(ValueError, match="subpixel must be True or False, got 'no'"):
         get_matcher("disk+lightglue", subpixel="no")
+    with pytest.raises(ValueError, match=r"width_confidence must be in \(0, 1\) or -1 \(off\), got 1.5"):
+        get_matcher("disk+lightglue", width_confidence=1.5)
+    with pytest.raises(ValueError, match="bucket must be >= 1, got 0"):
+        get_matcher("disk+lightglue", bucket=0)
+    with pytest.raises(ValueError, match="conv_backend must be 'xla' or 'onednn', got 'mkl'"):
+        get_matcher("disk+lightglue", conv_backend="mkl")
 
 
 def test_no_subpixel_flag_is_for_disk_lightglue_only(tmp_path, capsys):
@@ -85,6 +91,9 @@ def test_settings_hold_the_weight_digests(small):
                                                                                    "disk_lightglue.pth")
     assert {k: s[k] for k in ("max_keypoints", "nms_window", "score_threshold", "filter_threshold", "subpixel")} == {
         "max_keypoints": 128, "nms_window": 5, "score_threshold": 0.0, "filter_threshold": 0.1, "subpixel": True}
+    # LightGlue's early stopping and pruning on by default, at the reference's confidences
+    assert (s["depth_confidence"], s["width_confidence"], s["bucket"]) == (0.95, 0.99, 128)
+    assert "depth_confidence" not in _matcher(max_keypoints=128, depth_confidence=-1, width_confidence=-1).settings
     json.dumps(s)  # stored in every match cache
 
 
@@ -161,8 +170,9 @@ def test_matches_are_the_references_on_kitti06(shared_data):
     """End to end against the PyTorch pipeline: frames 12 and 13 at 640x192, 512 keypoints; the
     fixture holds the reference's DISK keypoints and LightGlue matches (how it was made:
     docs/notes/issue-15-lightglue.md). The same coordinate pairs on >= 99 % of its matches, with
-    ``subpixel=False`` (the reference's integer keypoints)."""
-    m = _matcher(max_keypoints=512, subpixel=False)
+    ``subpixel=False`` (the reference's integer keypoints), and early stopping and pruning off, as the
+    fixture's reference run (tests/test_features_lightglue_adaptive.py checks them on)."""
+    m = _matcher(max_keypoints=512, subpixel=False, depth_confidence=-1, width_confidence=-1)
     a, b, _, _ = load_kitti06_pair(shared_data, KITTI06_PAIRS[2], (640, 192))
     ours = m.match(m.detect(a), m.detect(b))
     with np.load(FIXTURES / "lightglue_kitti06_12-13.npz") as fx:

@@ -33,8 +33,9 @@ from raumvo_jax.features._types import Matches
 __all__ = ["DiskLightGlueMatcher", "LIGHTGLUE_WEIGHTS"]
 
 LIGHTGLUE_WEIGHTS = ("disk+lightglue", "disk_lightglue.pth")  # (matcher, filename) in features.weights
-DEPTH_CONFIDENCE = -1.0  # LightGlue's early stopping: off (docs/notes/issue-24-match.md)
-WIDTH_CONFIDENCE = -1.0  # LightGlue's point pruning: off
+# LightGlue's early stopping and point pruning at the reference's defaults (docs/notes/issue-24-match.md)
+DEPTH_CONFIDENCE = 0.95
+WIDTH_CONFIDENCE = 0.99
 
 
 def _weights(path, default: tuple[str, str]) -> tuple[pathlib.Path, str]:
