@@ -108,7 +108,8 @@ def run(args) -> int:
         s = report.result.summary()
         fallback = ""
         if args.mode in odometry.MODES_USING_F2F:
-            fallback = f", F2F fell back to the pose network on {s['f2f_failed']} of {s['pairs']} pairs"
+            fallback = (f", F2F's rotation on {s['f2f_rotation_used']} of {s['pairs']} pairs (the pose network's on "
+                        f"the rest)")
         print(f"{report.name}: {s['frames']} frames in {s['timings_s']['total']:.1f} s{fallback} -> {written['kitti']}")
 
     only_odometry = evaluation.EvaluationSettings(odometry=settings, metrics=False, depth=False)

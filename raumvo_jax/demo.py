@@ -207,7 +207,7 @@ def _score(out: pathlib.Path, sequence, models: dict, reports: dict) -> dict:
     strip_path = write_depth_strip(out / "depth_strip.png", models["RAUM-VO (raumvo)"], sequence, strip_frame)
     raumvo = reports["RAUM-VO (raumvo)"].sequences[name].result.summary()
     length = float(rv_eval.path_distances(sequence.poses)[-1])
-    note = (f"F2F replaced the network's rotation on {raumvo['pairs'] - raumvo['f2f_failed']} of {raumvo['pairs']} "
+    note = (f"F2F replaced the network's rotation on {raumvo['f2f_rotation_used']} of {raumvo['pairs']} "
             f"pairs (the rest fell back to the pose network). The test sequence drives {length:.0f} m: t_err and "
             f"r_err are the means over its 100 m segments ('-' on a sequence shorter than 100 m).")
     depth_rows = {f"{name} {label.split(' (')[0]}": report.sequences[name].depth for label, report in reports.items()}

@@ -200,7 +200,7 @@ def test_raumvo_mode_starts_f2f_as_asked_and_falls_back_where_it_fails(init):
     T_pn = np.asarray(se3.from_pose_vector(oracle.vectors.astype(np.float64)))
     assert list(res.diagnostics.rotation_source) == ["f2f", "f2f", "pose_net", "f2f", "f2f", "f2f"]
     assert res.counts["rotation_source"] == {"f2f": 5, "pose_net": 1}
-    assert res.summary()["f2f_failed"] == 1
+    assert res.summary()["f2f_failed"] == 1 and res.summary()["f2f_rotation_used"] == 5
     for p in range(6):
         R_expect = T_pn[p, :3, :3] if p == 2 else R_f2f[p]
         np.testing.assert_allclose(res.T_rel[p, :3, :3], R_expect, atol=1e-6)

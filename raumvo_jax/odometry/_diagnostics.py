@@ -133,7 +133,8 @@ class OdometryResult:
         return self.diagnostics.counts()
 
     def summary(self) -> dict[str, Any]:
-        """The ``NAME.summary.json`` record: sizes, settings, sources, F2F failures, timings."""
+        """The ``NAME.summary.json`` record: sizes, settings, sources, F2F failures (``f2f_failed``: not
+        F2F's strict ``success``; ``f2f_rotation_used``: pairs whose rotation is F2F's), timings."""
         d = self.diagnostics
         ran_f2f = d.f2f_steps >= 0
         return {
@@ -144,6 +145,9 @@ class OdometryResult:
             "sources": self.counts,
             "f2f_tried": int(ran_f2f.sum()),
             "f2f_failed": int((ran_f2f & ~d.f2f_success).sum()),
+            # Not 'pairs - f2f_failed': F2F's rotation is used wherever it is rotation_valid, a
+            # stricter test (the translation too) decides f2f_failed.
+            "f2f_rotation_used": int((ran_f2f & (d.rotation_source == "f2f")).sum()),
             "mean_matches_used": float(d.matches_used.mean()) if d.num_pairs else 0.0,
             "timings_s": {k: round(float(v), 4) for k, v in self.timings.items()},
         }
