@@ -31,8 +31,8 @@ def get_config() -> ConfigDict:
             "min_depth": 0.1,
             "max_depth": 100.0,
             "dtype": "float32",                # computation dtype ("bfloat16": f32 params, bf16 convs)
-            "conv_backend": "xla",             # "onednn": oneDNN's convolutions on CPU; "auto": oneDNN's where
-                                               # they run (Linux x86-64 CPU, float32, a C++ compiler), else XLA's
+            "conv_backend": "auto",            # oneDNN's convolutions where they run (Linux x86-64 CPU, float32,
+                                               # a C++ compiler), else XLA's; "xla"; "onednn"
             "pretrained": None,                # torchvision resnet18 .pth for both encoders
             "encoder_blocks": [2, 2, 2, 2],    # ResNet18; smaller only for tests
             "width_divisor": 1,                # channels // divisor; > 1 only for tests
