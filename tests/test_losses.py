@@ -260,3 +260,53 @@ def test_total_loss_weights_and_errors():
     with pytest.raises(ValueError, match="unknown"):
         total_loss(terms, {"photometric": 1.0, "smooth": 1.0})
     assert total_loss(terms, {"photometric": 1.0, "rotation": 0.0}) == pytest.approx(0.3)
+
+
+def _per_source_losses(images, disparity, depth, pose_vectors, K, source_depths, rng):
+    """The triplet losses as assembled before both sources shared one warp: one
+    ``inverse_warp`` per source, image and source depth sampled separately (the reference)."""
+    from raumvo_jax.losses import source_poses
+    from raumvo_jax.warping import inverse_warp
+
+    T = source_poses(pose_vectors)
+    sources = jnp.stack([images[:, 0], images[:, 2]])
+    warps = [inverse_warp(sources[s], depth, T[s], K, source_depth=source_depths[:, s]) for s in range(2)]
+    photometric, _, mask = photometric_loss(jnp.stack([w.image for w in warps]), images[:, 1], sources,
+                                            automask=True, rng=rng)
+    consistency = depth_consistency_loss(*(jnp.stack([getattr(w, f) for w in warps])
+                                           for f in ("computed_depth", "projected_depth", "valid")))
+    return {"photometric": photometric, "smoothness": smoothness_loss(disparity, images[:, 1]),
+            "consistency": consistency, "automask_fraction": jnp.mean(mask)}
+
+
+def test_triplet_losses_match_the_per_source_warps():
+    """One warp over both sources (source depth as a fourth channel) gives the per-source
+    warps' terms and gradients (float64, a textured scene, a general motion, varied depth)."""
+    rs = np.random.RandomState(3)
+    b, h, w = 2, 10, 14
+    images = jnp.asarray(rs.rand(b, 3, h, w, 3))
+    disparity = jnp.asarray(0.2 + 0.6 * rs.rand(b, h, w, 1))
+    source_depths = jnp.asarray(2.0 + 3.0 * rs.rand(b, 2, h, w, 1))
+    K = jnp.asarray(np.tile(np.array([[12.0, 0, (w - 1) / 2], [0, 12.0, (h - 1) / 2], [0, 0, 1]]), (b, 1, 1)))
+    pose_vectors = jnp.asarray(np.concatenate([0.3 * rs.randn(b, 2, 3), 0.05 * rs.randn(b, 2, 3)], -1))
+    rng = jax.random.key(7)
+
+    def weighted(fn):
+        def f(disp, src, pose):
+            terms = fn(images, disp, 1.0 / disp, pose, K, src, rng)
+            return terms["photometric"] + 0.1 * terms["smoothness"] + 0.5 * terms["consistency"], terms
+        return jax.value_and_grad(f, argnums=(0, 1, 2), has_aux=True)
+
+    def assembled(images_, disp, depth, pose, K_, src, rng_):
+        return triplet_losses(images_, disp, depth, pose, K_, source_depths=src, automask=True, rng=rng_)
+
+    (total, terms), grads = weighted(assembled)(disparity, source_depths, pose_vectors)
+    (total_ref, terms_ref), grads_ref = weighted(_per_source_losses)(disparity, source_depths, pose_vectors)
+    assert 0.05 < float(terms_ref["automask_fraction"]) < 1.0  # both branches of the auto-mask taken
+    assert float(terms_ref["consistency"]) > 1e-3
+    for key, value in terms_ref.items():
+        np.testing.assert_allclose(float(terms[key]), float(value), rtol=1e-12, err_msg=key)
+    np.testing.assert_allclose(float(total), float(total_ref), rtol=1e-12)
+    for g, g_ref in zip(grads, grads_ref):
+        assert float(jnp.max(jnp.abs(g_ref))) > 0
+        np.testing.assert_allclose(np.asarray(g), np.asarray(g_ref), rtol=1e-10, atol=1e-14)
