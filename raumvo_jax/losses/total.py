@@ -22,7 +22,7 @@ from raumvo_jax.losses.consistency import depth_consistency_loss
 from raumvo_jax.losses.photometric import photometric_loss
 from raumvo_jax.losses.rotation import rotation_loss
 from raumvo_jax.losses.smoothness import smoothness_loss
-from raumvo_jax.warping import Warp, inverse_warp
+from raumvo_jax.warping import inverse_warp
 
 __all__ = ["triplet_losses", "total_loss", "source_poses", "LOSS_TERMS"]
 
@@ -36,26 +36,6 @@ def source_poses(pose_vectors: Float[Array, "B 2 6"]) -> Float[Array, "2 B 4 4"]
     T_prev_t = se3.from_pose_vector(pose_vectors[:, 0])
     T_next_t = se3.from_pose_vector(pose_vectors[:, 1], invert=True)
     return jnp.stack([T_prev_t, T_next_t])
-
-
-def _warp_sources(sources: Float[Array, "2 B H W C"], target_depth: Float[Array, "B H W 1"],
-                  T_source_target: Float[Array, "2 B 4 4"], K: Float[Array, "B 3 3"],
-                  source_depths: Float[Array, "2 B H W 1"] | None) -> Warp:
-    """Both sources warped into the target in one :func:`inverse_warp` call over 2B views.
-
-    The source depth, when given, travels as a fourth channel of the source image, so that
-    one bilinear sampling (and, in the backward pass, one scatter) serves the image and the
-    depth. Returns a :class:`Warp` whose fields have a leading source axis (2, B, ...):
-    ``projected_depth`` is None without ``source_depths``.
-    """
-    s, b, h, w, c = sources.shape
-    maps = sources if source_depths is None else jnp.concatenate([sources, source_depths], axis=-1)
-    warp = inverse_warp(maps.reshape((s * b,) + maps.shape[2:]), jnp.tile(target_depth, (s, 1, 1, 1)),
-                        T_source_target.reshape(s * b, 4, 4), jnp.tile(K, (s, 1, 1)))
-    split = lambda x: x.reshape((s, b) + x.shape[1:])  # noqa: E731
-    sampled = split(warp.image)
-    return Warp(image=sampled[..., :c], valid=split(warp.valid), computed_depth=split(warp.computed_depth),
-                projected_depth=None if source_depths is None else sampled[..., c:], pixels=split(warp.pixels))
 
 
 def triplet_losses(images: Float[Array, "B 3 H W C"], target_disparity: Float[Array, "B H W 1"],
@@ -84,11 +64,19 @@ def triplet_losses(images: Float[Array, "B 3 H W C"], target_disparity: Float[Ar
     for name, x in (("target_disparity", target_disparity), ("target_depth", target_depth)):
         if x.shape != (b, h, w, 1):
             raise ValueError(f"triplet_losses: '{name}' must have shape {(b, h, w, 1)}, got {tuple(x.shape)}")
+    T_source_target = source_poses(pose_vectors)
     target = images[:, 1]
     sources = jnp.stack([images[:, 0], images[:, 2]])
-    warp = _warp_sources(sources, target_depth, source_poses(pose_vectors), K,
-                         None if source_depths is None else jnp.swapaxes(source_depths, 0, 1))
-    photometric, _, mask = photometric_loss(warp.image, target, sources, ssim_weight=ssim_weight,
+    warped, computed, projected, valid = [], [], [], []
+    for s in range(2):
+        warp = inverse_warp(sources[s], target_depth, T_source_target[s], K,
+                            source_depth=None if source_depths is None else source_depths[:, s])
+        warped.append(warp.image)
+        if source_depths is not None:
+            computed.append(warp.computed_depth)
+            projected.append(warp.projected_depth)
+            valid.append(warp.valid)
+    photometric, _, mask = photometric_loss(jnp.stack(warped), target, sources, ssim_weight=ssim_weight,
                                             automask=automask, rng=rng)
     terms = {
         "photometric": photometric,
@@ -96,7 +84,7 @@ def triplet_losses(images: Float[Array, "B 3 H W C"], target_disparity: Float[Ar
         "automask_fraction": jnp.mean(mask),
     }
     if source_depths is not None:
-        terms["consistency"] = depth_consistency_loss(warp.computed_depth, warp.projected_depth, warp.valid)
+        terms["consistency"] = depth_consistency_loss(jnp.stack(computed), jnp.stack(projected), jnp.stack(valid))
     if omega_f2f is not None:
         if f2f_success is None:
             raise ValueError("triplet_losses: 'omega_f2f' needs 'f2f_success'")
