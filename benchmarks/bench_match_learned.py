@@ -150,7 +150,7 @@ def _f2f_errors(matches_list, poses, K) -> np.ndarray:
     from raumvo_jax import f2f
     from raumvo_jax.f2f.synthetic import rotation_error_deg
     from raumvo_jax.geometry import camera, se3
-    from raumvo_jax.odometry._matching import pad_matches
+    from raumvo_jax.odometry import pad_matches
 
     kp_a, kp_b, weights_, used = pad_matches(matches_list, 1024, 0.9)
     Ks = np.broadcast_to(np.asarray(K), (len(matches_list), 3, 3))
