@@ -88,6 +88,7 @@ def test_nothing_pruned_equals_the_unpruned_module(tiny):
     np.testing.assert_array_equal(off.matches_a, got.matches_a)
 
 
+@pytest.mark.slow  # compiles every layer's head program
 def test_early_stop_uses_that_layers_head(tiny):
     sd, variables = tiny
     m, n = 20, 24

@@ -18,9 +18,9 @@ __all__ = ["F2FResult"]
 # exactly singular (A of a plane) come out within about 1 eps * total weight of zero
 # (measured: docs/notes/issue-17-f2f.md): ZERO_FLOOR, with a margin, tells "exactly zero".
 # It is applied to the moment of whitened bearings (:func:`_conditioned_spectrum`), whose
-# small eigenvalues are not crushed by a narrow field of view: real sub-pixel matches of
-# a near-pure rotation sit only a few eps above zero in A itself, tens to hundreds above it
-# once whitened (docs/notes/issue-23-f2f-flags.md). A translation direction whose
+# small eigenvalues are not crushed by a narrow field of view: in A itself, accurate matches
+# of a near-pure rotation can sit at the rounding level of an exact degeneracy
+# (docs/notes/issue-23-f2f-flags.md). A translation direction whose
 # eigenvalue gap is k times the rounding error is uncertain by about 1/k radians:
 # DIRECTION_FLOOR = 64 keeps that below 1 degree.
 ZERO_FLOOR = 8.0

@@ -22,11 +22,10 @@
 // so it must not be used.
 // A plan (primitive + reorders) is cached per kind, shape and attributes: creating one costs more
 // than a small convolution. Every primitive takes its scratchpad from the caller
-// (scratchpad_mode::user), one per execution: with the library's scratchpad, which the wheels
-// keep per thread, a primitive created on one of XLA's threads and run on another wrote past
-// that thread's buffer (gemm_convolution_bwd_weights' im2col: a SIGSEGV in memset, or heap
-// corruption, in the demo's training step; docs/notes/issue-25-onednn.md). oneDNN's threads follow OpenMP (OMP_NUM_THREADS, else the CPUs of the
-// process's affinity mask).
+// (scratchpad_mode::user), one per execution: the library's scratchpad is kept per thread and
+// sized by the primitives created on that thread, while XLA runs a cached plan on any of its
+// threads (docs/notes/issue-25-onednn.md). oneDNN's threads follow OpenMP (OMP_NUM_THREADS,
+// else the CPUs of the process's affinity mask).
 
 #include <array>
 #include <cstdint>
